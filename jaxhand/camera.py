@@ -77,7 +77,7 @@ def project(cam: Camera, points):
     xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
     yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
     K = cam.K
-    u = K[0, 0] * xd + K[0, 1] * yd + K[0, 2]
+    u = K[0, 0] * xd + K[0, 2]
     v = K[1, 1] * yd + K[1, 2]
     return jnp.stack([u, v], axis=-1), z
 
@@ -92,7 +92,10 @@ def _check_camera(name, K, dist, R, t, width, height):
     if not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0.999 - 1e-3:
         raise CameraError(f"{where}: field 'R' is not a rotation matrix (R R^T != I or det != 1)")
     if K[0, 0] <= 0 or K[1, 1] <= 0 or abs(K[2, 2] - 1) > 1e-9 or np.any(K[1:, 0] != 0) or K[2, 1] != 0:
-        raise CameraError(f"{where}: field 'K' must be [[fx,s,cx],[0,fy,cy],[0,0,1]] with fx, fy > 0")
+        raise CameraError(f"{where}: field 'K' must be [[fx,0,cx],[0,fy,cy],[0,0,1]] with fx, fy > 0")
+    if K[0, 1] != 0:
+        raise CameraError(f"{where}: field 'K' has skew K[0][1] = {K[0, 1]}; the OpenCV camera "
+                          "model (and jaxhand) has none")
     if int(width) <= 0 or int(height) <= 0 or int(width) != width or int(height) != height:
         raise CameraError(f"{where}: width/height must be positive integers, got {width}x{height}")
 

@@ -1,0 +1,48 @@
+"""Export a posed hand through trimesh (PLY, GLB, OBJ, STL)."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import JaxhandError
+
+_FORMATS = {".ply": "ply", ".glb": "glb", ".obj": "obj", ".stl": "stl"}
+
+
+def posed_trimesh(model, pose):
+    """A ``trimesh.Trimesh`` of the hand at ``pose`` (world mm), via :func:`skin`."""
+    import trimesh
+
+    from .model import skin
+
+    v = np.asarray(skin(model, np.asarray(pose, dtype=np.float32)), dtype=np.float64)
+    return trimesh.Trimesh(v, model.faces, process=False)
+
+
+def export_mesh(model, pose, path) -> Path:
+    """Write the posed hand to ``path`` (format from the suffix: .ply/.glb/.obj/.stl),
+    atomically. Returns the path."""
+    path = Path(path)
+    fmt = _FORMATS.get(path.suffix.lower())
+    if fmt is None:
+        raise JaxhandError(f"export_mesh: {path}: unknown mesh format {path.suffix!r}; "
+                           f"expected one of {sorted(_FORMATS)}")
+    mesh = posed_trimesh(model, pose)
+    data = mesh.export(file_type=fmt)
+    if isinstance(data, str):
+        data = data.encode()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path

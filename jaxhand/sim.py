@@ -1,0 +1,411 @@
+"""The hand-pose simulator: pose -> multi-view silhouettes (and colour frames), pose
+sources (the paper's named poses, a natural random sampler), silhouette degradations, and
+``python -m jaxhand.sim`` which writes a capture.
+
+Rasterisation is exact at pixel centres: a pixel is hand iff its centre (integer
+coordinates) lies inside some projected front-facing triangle. It runs as a vectorised
+scanline fill (one span per triangle and row, a difference array per row), so it does not
+depend on OpenCV's polygon rules.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .camera import Camera, project
+from .errors import JaxhandError
+from .hand import DOF_INDEX, DOF_NAMES, N_DOF, HandModel, default_hand, skin
+from .hand.model import matrix_to_rotvec
+
+__all__ = ["render_silhouettes", "render_color", "project_mesh", "base_pose", "named_pose",
+           "POSE_NAMES", "random_poses", "degrade", "Degradation", "simulate_capture",
+           "default_scene", "rasterize"]
+
+# ----------------------------------------------------------------------------------
+# poses
+
+#: The default scene's hand base: the hand points up (+Z), palm toward the front camera
+#: (-Y), the wrist crease 95 mm below the workspace centre.
+_BASE_R = np.stack([[0, 0, 1.0], [1.0, 0, 0], [0, 1.0, 0]], axis=1)  # hand x->Z, y->X, z->Y
+_BASE_T = np.array([0.0, 0.0, -95.0])
+
+
+def base_pose() -> np.ndarray:
+    """The flat hand (all finger DOFs 0) at the default scene's base, (31,) float32."""
+    p = np.zeros(N_DOF, np.float32)
+    p[0:3] = _BASE_T
+    p[3:6] = matrix_to_rotvec(_BASE_R)
+    return p
+
+
+def _deg(**kw):
+    p = base_pose()
+    for k, v in kw.items():
+        p[DOF_INDEX[k]] = math.radians(v)
+    return p
+
+
+_NAMED = {
+    "flat": lambda: base_pose(),
+    # The paper's simulator experiment: index MP flexed 10 degrees, the rest straight.
+    "paper-mp10": lambda: _deg(index_mp_flex=10.0),
+    "paper-mp30": lambda: _deg(index_mp_flex=30.0),
+    "paper-mp45": lambda: _deg(index_mp_flex=45.0),
+    "point": lambda: _deg(**{f"{f}_{j}": v for f in ("middle", "ring", "little")
+                             for j, v in (("mp_flex", 80), ("pip_flex", 95), ("dip_flex", 60))},
+                          thumb_cm_abd=30, thumb_mp_flex=35, thumb_ip_flex=30),
+    "fist": lambda: _deg(**{f"{f}_{j}": v for f in ("index", "middle", "ring", "little")
+                            for j, v in (("mp_flex", 85), ("pip_flex", 100), ("dip_flex", 65))},
+                         thumb_cm_abd=35, thumb_cm_flex=25, thumb_mp_flex=40, thumb_ip_flex=40,
+                         little_cm_flex=12, ring_cm_flex=6),
+    "spread": lambda: _deg(index_mp_abd=15, middle_mp_abd=3, ring_mp_abd=-10, little_mp_abd=-18,
+                           thumb_cm_abd=25, thumb_cm_flex=-15),
+    "pinch": lambda: _deg(index_mp_flex=40, index_pip_flex=55, index_dip_flex=35,
+                          thumb_cm_abd=45, thumb_cm_flex=20, thumb_mp_flex=20, thumb_ip_flex=20),
+    "victory": lambda: _deg(index_mp_abd=12, middle_mp_abd=-6,
+                            **{f"{f}_{j}": v for f in ("ring", "little")
+                               for j, v in (("mp_flex", 80), ("pip_flex", 95), ("dip_flex", 60))},
+                            thumb_cm_abd=35, thumb_cm_flex=25, thumb_mp_flex=30, thumb_ip_flex=25),
+}
+POSE_NAMES = tuple(_NAMED)
+
+
+def named_pose(name: str) -> np.ndarray:
+    """A named pose at the default base: ``flat``, ``paper-mp10`` (the paper's experiment:
+    index MP flexed 10 deg), ``paper-mp30``, ``paper-mp45``, ``point``, ``fist``,
+    ``spread``, ``pinch``, ``victory``."""
+    if name not in _NAMED:
+        raise JaxhandError(f"unknown pose {name!r}; expected one of {', '.join(POSE_NAMES)}")
+    return _NAMED[name]().astype(np.float32)
+
+
+def random_poses(n: int, *, seed: int = 0, spread: float = 0.5, model: HandModel | None = None,
+                 base: np.ndarray | None = None, wrist_jitter_mm: float = 0.0,
+                 wrist_jitter_deg: float = 0.0) -> np.ndarray:
+    """``n`` natural random poses (n, 31) within the joint limits.
+
+    Each finger draws one curl ``c ~ U(0, spread)`` that drives its MP/PIP/DIP together
+    (the DIP-PIP coupling of real hands, DIP ~ 2/3 PIP), plus independent jitter of
+    ``0.15 * spread`` of each range, and a small abduction; the thumb likewise. ``spread``
+    in [0, 1] scales how far from the flat hand poses go.
+    """
+    if not (0.0 <= spread <= 1.0):
+        raise JaxhandError(f"random_poses: spread must be in [0, 1], got {spread}")
+    model = model or default_hand()
+    rng = np.random.default_rng(seed)
+    lo, hi = np.asarray(model.lower, np.float64), np.asarray(model.upper, np.float64)
+    out = np.repeat((base_pose() if base is None else np.asarray(base))[None].astype(np.float64), n, 0)
+    for k in range(n):
+        p = out[k]
+        for f in ("index", "middle", "ring", "little"):
+            c = rng.uniform(0, spread)
+            for j, frac in (("mp_flex", 0.9), ("pip_flex", 1.0), ("dip_flex", 0.67)):
+                i = DOF_INDEX[f"{f}_{j}"]
+                p[i] = c * frac * hi[i] + rng.normal(0, 0.08 * spread) * (hi[i] - lo[i])
+            i = DOF_INDEX[f"{f}_mp_abd"]
+            p[i] = rng.uniform(-0.6, 0.6) * spread * hi[i] * (1 - 0.7 * c)
+            i = DOF_INDEX[f"{f}_cm_flex"]
+            p[i] = c * hi[i]
+        c = rng.uniform(0, spread)
+        for j, frac in (("cm_flex", 0.5), ("cm_abd", 0.7), ("mp_flex", 0.7), ("mp_abd", 0.0), ("ip_flex", 0.6)):
+            i = DOF_INDEX[f"thumb_{j}"]
+            p[i] = c * frac * hi[i] + rng.normal(0, 0.08 * spread) * (hi[i] - lo[i])
+        if wrist_jitter_mm > 0:
+            p[0:3] += rng.normal(0, wrist_jitter_mm, 3)
+        if wrist_jitter_deg > 0:
+            from .hand.model import rotvec_to_matrix
+            dR = np.asarray(rotvec_to_matrix(jnp.asarray(rng.normal(0, math.radians(wrist_jitter_deg), 3))))
+            R = dR @ np.asarray(rotvec_to_matrix(jnp.asarray(p[3:6])))
+            p[3:6] = matrix_to_rotvec(R)
+        fin = slice(6, N_DOF)
+        p[fin] = np.clip(p[fin], lo[fin], hi[fin])
+    return out.astype(np.float32)
+
+
+# ----------------------------------------------------------------------------------
+# rasterisation
+
+
+@jax.jit
+def _project_all(cams_K, cams_d, cams_R, cams_t, verts):
+    def one(K, d, R, t):
+        return project(Camera(K, d, R, t), verts)
+    return jax.vmap(one)(cams_K, cams_d, cams_R, cams_t)
+
+
+def project_mesh(verts, cameras: Sequence[Camera]):
+    """Project (V, 3) world vertices into every camera: ``(uv (N, V, 2), depth (N, V))``
+    as float64 numpy arrays."""
+    K = jnp.stack([c.K for c in cameras]); d = jnp.stack([c.dist for c in cameras])
+    R = jnp.stack([c.R for c in cameras]); t = jnp.stack([c.t for c in cameras])
+    uv, z = _project_all(K, d, R, t, jnp.asarray(verts, jnp.float32))
+    return np.asarray(uv, np.float64), np.asarray(z, np.float64)
+
+
+def rasterize(uv: np.ndarray, faces: np.ndarray, width: int, height: int, *, cull=True) -> np.ndarray:
+    """Fill the triangles ``uv[faces]`` into a (height, width) uint8 mask (255 = covered).
+
+    A pixel is set iff its centre (integer coordinates) is inside a triangle (closed on
+    the left of each row's span, exact up to float rounding). With ``cull`` only
+    counter-clockwise-in-the-image triangles (front faces of an outward mesh seen by an
+    OpenCV camera, whose image y points down) are drawn; the union of the front faces of a
+    closed surface is its silhouette.
+    """
+    tri = uv[faces]  # (F, 3, 2)
+    if cull:
+        e1 = tri[:, 1] - tri[:, 0]
+        e2 = tri[:, 2] - tri[:, 0]
+        cross = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+        tri = tri[cross < 0]  # y down flips the sign: front faces have cross < 0
+    mask = np.zeros((height, width), np.uint8)
+    if len(tri) == 0:
+        return mask
+    ys = tri[..., 1]
+    r0 = np.maximum(np.ceil(ys.min(1)), 0).astype(np.int64)
+    r1 = np.minimum(np.floor(ys.max(1)), height - 1).astype(np.int64)
+    nrow = np.maximum(r1 - r0 + 1, 0)
+    keep = nrow > 0
+    tri, r0, nrow = tri[keep], r0[keep], nrow[keep]
+    if len(tri) == 0:
+        return mask
+    tid = np.repeat(np.arange(len(tri)), nrow)
+    row = r0[tid] + (np.arange(tid.size) - np.repeat(np.cumsum(nrow) - nrow, nrow))
+    y = row.astype(np.float64)
+    xl = np.full(tid.size, np.inf)
+    xr = np.full(tid.size, -np.inf)
+    for a, b in ((0, 1), (1, 2), (2, 0)):
+        pa, pb = tri[tid, a], tri[tid, b]
+        ya, yb = pa[:, 1], pb[:, 1]
+        lo, hi = np.minimum(ya, yb), np.maximum(ya, yb)
+        hit = (y >= lo) & (y <= hi) & (hi > lo)
+        t = np.where(hit, (y - ya) / np.where(hi > lo, yb - ya, 1.0), 0.0)
+        x = pa[:, 0] + t * (pb[:, 0] - pa[:, 0])
+        xl = np.where(hit, np.minimum(xl, x), xl)
+        xr = np.where(hit, np.maximum(xr, x), xr)
+    c0 = np.maximum(np.ceil(xl), 0).astype(np.int64)
+    c1 = np.minimum(np.floor(xr), width - 1).astype(np.int64)
+    ok = c1 >= c0
+    row, c0, c1 = row[ok], c0[ok], c1[ok]
+    if row.size == 0:
+        return mask
+    # Difference array over the touched bounding box only, cumulated along rows.
+    y0, y1 = row.min(), row.max() + 1
+    x0, x1 = c0.min(), c1.max() + 2
+    bw = x1 - x0
+    lin0 = (row - y0) * bw + (c0 - x0)
+    lin1 = (row - y0) * bw + (c1 + 1 - x0)
+    n = (y1 - y0) * bw
+    diff = (np.bincount(lin0, minlength=n) - np.bincount(lin1, minlength=n)).reshape(y1 - y0, bw)
+    cov = np.cumsum(diff, axis=1)[:, : bw - 1] > 0
+    mask[y0:y1, x0:x1 - 1][cov] = 255
+    return mask
+
+
+_skin_jit = jax.jit(skin)
+
+
+def _check_in_front(depth, cameras):
+    for i, c in enumerate(cameras):
+        if np.any(depth[i] <= 1.0):
+            raise JaxhandError(f"camera {c.name!r}: part of the hand is behind the camera "
+                               f"(min depth {depth[i].min():.1f} mm); move the hand or the camera")
+
+
+def render_silhouettes(model: HandModel, pose, cameras: Sequence[Camera]) -> np.ndarray:
+    """One uint8 mask per camera, (N, H, W), 255 where the posed hand covers the pixel
+    centre, 0 elsewhere. All cameras must share one image size."""
+    sizes = {(c.width, c.height) for c in cameras}
+    if len(sizes) != 1:
+        raise JaxhandError(f"render_silhouettes: cameras have different sizes {sorted(sizes)}")
+    w, h = sizes.pop()
+    verts = _skin_jit(model, jnp.asarray(pose, jnp.float32))
+    uv, depth = project_mesh(verts, cameras)
+    _check_in_front(depth, cameras)
+    return np.stack([rasterize(uv[i], model.faces, w, h) for i in range(len(cameras))])
+
+
+BLUE_BGR = (190, 90, 30)
+SKIN_BGR = (120, 160, 215)
+
+
+def render_color(model: HandModel, pose, cameras: Sequence[Camera], *, background=BLUE_BGR,
+                 skin_bgr=SKIN_BGR, light=(0.3, -0.5, 0.8), gradient=0.25, noise=3.0,
+                 seed=0) -> np.ndarray:
+    """Shaded colour frames (N, H, W, 3) uint8 BGR of the hand in front of a blue board,
+    with a lighting gradient over the board and Gaussian pixel noise (the paper's §7.1
+    set-up). Triangles are painted back to front with Lambert shading; the hand's pixels
+    are exactly :func:`render_silhouettes`' mask."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    w, h = cameras[0].width, cameras[0].height
+    verts = np.asarray(_skin_jit(model, jnp.asarray(pose, jnp.float32)), np.float64)
+    uv, depth = project_mesh(verts, cameras)
+    _check_in_front(depth, cameras)
+    f = model.faces
+    tri = verts[f]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    L = np.asarray(light, np.float64)
+    L /= np.linalg.norm(L)
+    out = []
+    yy, xx = np.mgrid[0:h, 0:w]
+    for i, cam in enumerate(cameras):
+        shade_bg = 1.0 - gradient * (0.5 * xx / w + 0.5 * yy / h)
+        img = np.asarray(background, np.float64)[None, None] * shade_bg[..., None]
+        img = img.astype(np.float32)
+        hand = np.zeros((h, w, 3), np.float32)
+        order = np.argsort(-depth[i][f].mean(1))
+        lam = 0.35 + 0.65 * np.abs(n @ L)
+        pts = np.round(uv[i][f] * 16).astype(np.int32)
+        for k in order:
+            col = tuple(float(c) * lam[k] for c in skin_bgr)
+            cv2.fillConvexPoly(hand, pts[k], col, lineType=cv2.LINE_8, shift=4)
+        m = rasterize(uv[i], f, w, h) > 0
+        # Pixels of the exact mask that painting missed get the mean skin shade.
+        miss = m & (hand.sum(-1) == 0)
+        hand[miss] = np.asarray(skin_bgr, np.float32) * 0.7
+        img[m] = hand[m]
+        img += rng.normal(0, noise, img.shape).astype(np.float32)
+        out.append(np.clip(img, 0, 255).astype(np.uint8))
+    return np.stack(out)
+
+
+# ----------------------------------------------------------------------------------
+# degradations
+
+
+from dataclasses import dataclass, field as dc_field  # noqa: E402
+
+
+@dataclass(frozen=True)
+class Degradation:
+    """Silhouette degradations for robustness studies (all off by default).
+
+    ``noise_px``: boundary noise (std of a random displacement of the outline, px);
+    ``morph_px``: dilation (> 0) or erosion (< 0) by that many pixels; ``drop_blobs``:
+    number of random discs (radius ``blob_px``) removed from the hand; ``calib_deg`` /
+    ``calib_mm``: a rotation/translation error applied to each camera used for carving
+    (the masks stay true); ``seed``.
+    """
+
+    noise_px: float = 0.0
+    morph_px: int = 0
+    drop_blobs: int = 0
+    blob_px: int = 6
+    calib_deg: float = 0.0
+    calib_mm: float = 0.0
+    seed: int = 0
+
+
+def degrade(masks: np.ndarray, deg: Degradation, cameras: Sequence[Camera] | None = None):
+    """Apply ``deg`` to masks (N, H, W); returns ``(masks, cameras)`` where the cameras are
+    perturbed when ``calib_*`` is set (else returned as given)."""
+    import cv2
+
+    from .camera import make_camera
+    from .hand.model import rotvec_to_matrix
+
+    rng = np.random.default_rng(deg.seed)
+    out = []
+    for m in np.asarray(masks):
+        m = (m > 0).astype(np.uint8) * 255
+        if deg.noise_px > 0:
+            # Smooth random field thresholded around the blurred mask: displaces the outline.
+            blur = cv2.GaussianBlur(m.astype(np.float32), (0, 0), max(deg.noise_px, 0.5))
+            nf = cv2.GaussianBlur(rng.normal(0, 1, m.shape).astype(np.float32), (0, 0), 2.0)
+            nf *= 127.0 * deg.noise_px / max(nf.std(), 1e-6) / 3.0
+            m = ((blur + nf) > 127.5).astype(np.uint8) * 255
+        if deg.morph_px != 0:
+            k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * abs(deg.morph_px) + 1,) * 2)
+            m = cv2.dilate(m, k) if deg.morph_px > 0 else cv2.erode(m, k)
+        if deg.drop_blobs > 0:
+            ys, xs = np.nonzero(m)
+            if len(ys):
+                for j in rng.integers(0, len(ys), deg.drop_blobs):
+                    cv2.circle(m, (int(xs[j]), int(ys[j])), deg.blob_px, 0, -1)
+        out.append(m)
+    cams = list(cameras) if cameras is not None else None
+    if cams is not None and (deg.calib_deg > 0 or deg.calib_mm > 0):
+        new = []
+        for c in cams:
+            dR = np.asarray(rotvec_to_matrix(jnp.asarray(rng.normal(0, math.radians(deg.calib_deg), 3), jnp.float32)))
+            R = dR @ np.asarray(c.R, np.float64)
+            t = np.asarray(c.t, np.float64) + rng.normal(0, deg.calib_mm, 3)
+            U, _, Vt = np.linalg.svd(R)
+            new.append(make_camera(np.asarray(c.K), U @ Vt, t, dist=np.asarray(c.dist), name=c.name,
+                                   width=c.width, height=c.height))
+        cams = new
+    return np.stack(out), cams
+
+
+# ----------------------------------------------------------------------------------
+# scenes and captures
+
+
+def default_scene(rig_name: str = "4view"):
+    """``(model, cameras, pose)`` of the built-in default scene: the default right hand
+    in the paper's pose ``paper-mp10`` seen by the paper's rig."""
+    from .camera import rig
+    return default_hand(), rig(rig_name), named_pose("paper-mp10")
+
+
+def simulate_capture(out_dir, *, pose="paper-mp10", rig_name="4view", color=False, model=None,
+                     cameras=None, frame="000000", seed=0):
+    """Render one frame and write it as a capture folder (masks or colour images, plus
+    truth.json). Returns the path."""
+    from . import io as jio
+    from .camera import rig
+    from .hand import fingertips
+
+    model = model or default_hand()
+    cams = cameras if cameras is not None else rig(rig_name)
+    p = named_pose(pose) if isinstance(pose, str) else np.asarray(pose, np.float32)
+    imgs = render_color(model, p, cams, seed=seed) if color else render_silhouettes(model, p, cams)
+    truth = make_truth(model, p)
+    jio.write_capture(out_dir, cams, {frame: imgs}, truth=truth)
+    return out_dir
+
+
+def make_truth(model: HandModel, pose) -> dict:
+    """The ``truth.json`` document of one frame: named pose (deg/mm) and fingertips."""
+    from .hand import TIP_NAMES, fingertips
+    from .io import pose_to_dict
+
+    tips = np.asarray(fingertips(model, jnp.asarray(pose, jnp.float32)), np.float64)
+    return {"pose": pose_to_dict(np.asarray(pose, np.float64), DOF_NAMES),
+            "pose_units": {"angles": "deg", "lengths": "mm"},
+            "fingertips_mm": {n: [round(float(x), 4) for x in tips[i]] for i, n in enumerate(TIP_NAMES)}}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(prog="python -m jaxhand.sim",
+                                 description="Render a simulated capture of the hand model.")
+    ap.add_argument("--pose", default="paper-mp10",
+                    help=f"a named pose ({', '.join(POSE_NAMES)}) or 'random'")
+    ap.add_argument("--seed", type=int, default=0, help="seed for --pose random and noise")
+    ap.add_argument("--spread", type=float, default=0.5, help="spread of --pose random (0..1)")
+    ap.add_argument("--rig", default="4view", help="3view, 4view or ring<N>")
+    ap.add_argument("--color", action="store_true", help="write blue-board colour frames instead of masks")
+    ap.add_argument("--out", default="out/sim", help="capture folder to write")
+    args = ap.parse_args(argv)
+    try:
+        pose = random_poses(1, seed=args.seed, spread=args.spread)[0] if args.pose == "random" else args.pose
+        path = simulate_capture(args.out, pose=pose, rig_name=args.rig, color=args.color, seed=args.seed)
+    except JaxhandError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"wrote capture {path} (rig {args.rig}, pose {args.pose}, "
+          f"{'colour frames' if args.color else 'masks'})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
