@@ -231,3 +231,25 @@ def test_videos_aligned_by_index(tmp_path):
     (tmp_path / "x.txt").write_text("x")
     with pytest.raises(SilhouetteError, match="neither an image folder nor a video"):
         sil.open_footage({"a": tmp_path / "x.txt"})
+
+
+# ------------------------------------------------------------------ the simulated hand
+
+
+def _as_rgb(frames):
+    """jaxhand.silhouette takes RGB. jaxhand.sim.render_color has returned BGR (OpenCV's
+    order); the board is blue, so its channel order is read off an image corner."""
+    corner = frames[:, :8, :8].reshape(-1, 3).mean(0)
+    return frames[..., ::-1] if corner[0] > corner[2] else frames
+
+
+@pytest.mark.parametrize("pose", ["paper-mp10", "fist"])
+def test_simulated_hand_iou(pose, cams4):
+    sim = pytest.importorskip("jaxhand.sim")
+    model = sim.default_hand()
+    p = sim.named_pose(pose)
+    frames = _as_rgb(sim.render_color(model, p, cams4, gradient=0.5, noise=5.0, seed=1))
+    truth = sim.render_silhouettes(model, p, cams4)
+    masks = sil.extract_masks(frames, camera_names=[c.name for c in cams4], frame=pose)
+    for c, m, t in zip(cams4, masks, truth):
+        assert iou(m, t) >= 0.97, (pose, c.name, iou(m, t))
