@@ -47,6 +47,7 @@ import os
 import re
 import shutil
 import struct
+import sys
 import tempfile
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -692,6 +693,23 @@ def read_capture(path, *, check_images: bool = True) -> Capture:
                    is_color=bool(is_color), files=files, background_files=backgrounds)
 
 
+def _exchange(a: Path, b: Path) -> bool:
+    """Swap two paths in one atomic step (Linux ``renameat2(RENAME_EXCHANGE)``); False where
+    that is unavailable, and the caller falls back to two renames."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        fn = libc.renameat2
+    except (OSError, AttributeError):
+        return False
+    AT_FDCWD, RENAME_EXCHANGE = -100, 2
+    fn.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p, ctypes.c_uint]
+    return fn(AT_FDCWD, os.fsencode(a), AT_FDCWD, os.fsencode(b), RENAME_EXCHANGE) == 0
+
+
 def _check_frame_name(name, where: str):
     if (not isinstance(name, str) or not name or name.startswith(".") or "/" in name or "\\" in name):
         raise CaptureError(f"{where}: frame name {name!r} cannot be a file name "
@@ -709,8 +727,9 @@ def write_capture(path, cameras: Sequence[Camera], frames: Mapping[str, Any], *,
     added when absent) or None. ``workspace``: ``{"center": [x, y, z], "size": mm}`` or None.
     ``backgrounds``: optional ``(N, H, W, 3)`` RGB empty-scene images.
 
-    The folder is built under a temporary name beside ``path`` and swapped in (two renames, the
-    old folder deleted last), so a failure leaves any earlier capture at ``path`` as it was. An
+    The folder is built under a temporary name beside ``path`` and swapped in: in one atomic
+    step on Linux (``renameat2`` exchange), elsewhere by two renames (the old folder moved
+    aside, then deleted last); a failure leaves any earlier capture at ``path`` as it was. An
     existing non-empty folder that is not a capture (no cameras.json) is refused.
     """
     root = Path(path)
@@ -787,6 +806,9 @@ def write_capture(path, cameras: Sequence[Camera], frames: Mapping[str, Any], *,
                 write_image_atomic(tmp / BACKGROUND_DIR / f"{cam.name}.png", a)
         if truth_doc is not None:
             write_json_atomic(tmp / "truth.json", truth_doc)
+        if root.exists() and _exchange(tmp, root):
+            shutil.rmtree(tmp, ignore_errors=True)  # tmp now holds the old capture
+            return root
         old = None
         if root.exists():
             old = Path(tempfile.mkdtemp(prefix=f".{root.name}.", suffix=".old", dir=root.parent))

@@ -94,7 +94,10 @@ def test_roundtrip_colour_sequence_truth_and_backgrounds(tmp_path):
     assert cap.truth_pose("f10", NAMES) is None
 
 
-def test_rewrite_replaces_old_capture(capture):
+@pytest.mark.parametrize("exchange", [True, False])
+def test_rewrite_replaces_old_capture(capture, monkeypatch, exchange):
+    if not exchange:  # the two-rename fallback used where renameat2 is missing
+        monkeypatch.setattr(io, "_exchange", lambda a, b: False)
     io.write_capture(capture, small_cams(), {"a": masks()["000000"]})
     cap = io.read_capture(capture)
     assert cap.frames == ["a"] and cap.truth is None and cap.workspace is None
