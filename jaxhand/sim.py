@@ -231,14 +231,14 @@ def render_silhouettes(model: HandModel, pose, cameras: Sequence[Camera]) -> np.
     return np.stack([rasterize(uv[i], model.faces, w, h) for i in range(len(cameras))])
 
 
-BLUE_BGR = (190, 90, 30)
-SKIN_BGR = (120, 160, 215)
+BLUE_RGB = (30, 90, 190)
+SKIN_RGB = (215, 160, 120)
 
 
-def render_color(model: HandModel, pose, cameras: Sequence[Camera], *, background=BLUE_BGR,
-                 skin_bgr=SKIN_BGR, light=(0.3, -0.5, 0.8), gradient=0.25, noise=3.0,
+def render_color(model: HandModel, pose, cameras: Sequence[Camera], *, background=BLUE_RGB,
+                 skin_rgb=SKIN_RGB, light=(0.3, -0.5, 0.8), gradient=0.25, noise=3.0,
                  seed=0) -> np.ndarray:
-    """Shaded colour frames (N, H, W, 3) uint8 BGR of the hand in front of a blue board,
+    """Shaded colour frames (N, H, W, 3) uint8 RGB (jaxhand's in-memory colour order) of the hand in front of a blue board,
     with a lighting gradient over the board and Gaussian pixel noise (the paper's §7.1
     set-up). Triangles are painted back to front with Lambert shading; the hand's pixels
     are exactly :func:`render_silhouettes`' mask."""
@@ -266,12 +266,12 @@ def render_color(model: HandModel, pose, cameras: Sequence[Camera], *, backgroun
         lam = 0.35 + 0.65 * np.abs(n @ L)
         pts = np.round(uv[i][f] * 16).astype(np.int32)
         for k in order:
-            col = tuple(float(c) * lam[k] for c in skin_bgr)
+            col = tuple(float(c) * lam[k] for c in skin_rgb)
             cv2.fillConvexPoly(hand, pts[k], col, lineType=cv2.LINE_8, shift=4)
         m = rasterize(uv[i], f, w, h) > 0
         # Pixels of the exact mask that painting missed get the mean skin shade.
         miss = m & (hand.sum(-1) == 0)
-        hand[miss] = np.asarray(skin_bgr, np.float32) * 0.7
+        hand[miss] = np.asarray(skin_rgb, np.float32) * 0.7
         img[m] = hand[m]
         img += rng.normal(0, noise, img.shape).astype(np.float32)
         out.append(np.clip(img, 0, 255).astype(np.uint8))

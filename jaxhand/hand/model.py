@@ -18,7 +18,7 @@ from .mesh import build_mesh
 from .skeleton import (DIGITS, DOF_NAMES, N_DOF, HandShape, build_bones, joint_limits,
                        tip_bones)
 
-__all__ = ["HandModel", "default_hand", "build_hand", "skin", "forward_kinematics",
+__all__ = ["HandModel", "default_hand", "build_hand", "skin", "skin_pose_jacobian", "forward_kinematics",
            "joint_positions", "fingertips", "dof_frames", "rotvec_to_matrix",
            "matrix_to_rotvec", "Kinematics"]
 
@@ -255,14 +255,85 @@ def forward_kinematics(model: HandModel, pose) -> Kinematics:
     return Kinematics(rot_w, org_w, srot, st)
 
 
+def _skin_autodiff(model: HandModel, pose) -> jnp.ndarray:
+    kin = forward_kinematics(model, pose)
+    return _blend(model, kin)
+
+
+@jax.custom_jvp
 def skin(model: HandModel, pose) -> jnp.ndarray:
     """Posed surface vertices (V, 3), world mm, for ``pose`` (31,): linear-blend skinning.
 
     The one skinning function of jaxhand. Jittable, ``vmap``-able over poses,
-    differentiable everywhere (pose 0 included).
+    differentiable everywhere (pose 0 included). Its derivative with respect to the pose
+    is analytic (:func:`skin_pose_jacobian`, each DOF's column is ``axis × (p - o)``
+    over its downstream share), which makes forward-mode Jacobians several times cheaper
+    than tracing the kinematics; derivatives with respect to the model's arrays (for
+    shape calibration) go through ordinary autodiff.
     """
+    return _skin_autodiff(model, pose)
+
+
+def _left_jacobian(r):
+    """SO(3) left Jacobian (3, 3) of the rotation vector ``r``: ``ω = J_l(r) ṙ``."""
+    th2 = jnp.sum(r * r)
+    small = th2 < 1e-8
+    th2s = jnp.where(small, 1.0, th2)
+    th = jnp.sqrt(th2s)
+    a = jnp.where(small, 0.5 - th2 / 24.0, (1.0 - jnp.cos(th)) / th2s)
+    b = jnp.where(small, 1.0 / 6.0 - th2 / 120.0, (th - jnp.sin(th)) / (th2s * th))
+    x, y, z = r[0], r[1], r[2]
+    zero = jnp.zeros_like(x)
+    K = jnp.stack([jnp.stack([zero, -z, y]), jnp.stack([z, zero, -x]), jnp.stack([-y, x, zero])])
+    return jnp.eye(3, dtype=r.dtype) + a * K + b * (K @ K)
+
+
+def skin_pose_jacobian(model: HandModel, pose, kin: Kinematics | None = None, verts=None):
+    """``∂ skin / ∂ pose`` as (31, V, 3): column ``d`` is the velocity of every vertex per
+    unit of DOF ``d``. Angle DOFs: ``a_d × (Q_vd - ω_vd o_d)`` with ``ω_vd`` the vertex's
+    weight on bones downstream of ``d`` and ``Q_vd`` its position carried by those bones;
+    wrist translation: unit vectors; wrist rotation vector: ``(J_l(r) e_k) × (v - t)``."""
+    pose = jnp.asarray(pose)
+    kin = forward_kinematics(model, pose) if kin is None else kin
+    v = _blend(model, kin) if verts is None else verts
+    W = model.weights
+    P = jnp.einsum("bij,vj->bvi", kin.skin_rot, model.verts) + kin.skin_t[:, None]
+    WP = W.T[:, :, None] * P  # (B, V, 3)
+    Q = jnp.einsum("db,bvi->dvi", model.downstream, WP)  # (31, V, 3)
+    om = model.downstream @ W.T  # (31, V)
+    o, a = dof_frames(model, pose)
+    J = jnp.cross(a[:, None, :], Q - om[:, :, None] * o[:, None, :])
+    nv = v.shape[0]
+    Jt = jnp.broadcast_to(jnp.eye(3, dtype=v.dtype)[:, None, :], (3, nv, 3))
+    w = _left_jacobian(pose[3:6]).T  # rows: world angular velocity per unit r_k
+    Jr = jnp.cross(w[:, None, :], (v - pose[0:3])[None])
+    return J.at[0:3].set(Jt).at[3:6].set(Jr)
+
+
+def _is_zero(t):
+    return isinstance(t, jax.custom_derivatives.SymbolicZero)
+
+
+def _skin_jvp(primals, tangents):
+    model, pose = primals
+    dmodel, dpose = tangents
     kin = forward_kinematics(model, pose)
-    return _blend(model, kin)
+    v = _blend(model, kin)
+    dv = jnp.zeros_like(v)
+    if not _is_zero(dpose):
+        J = skin_pose_jacobian(model, pose, kin, v)
+        dv = dv + jnp.einsum("d,dvi->vi", dpose, J)
+    leaves = jax.tree_util.tree_leaves(dmodel, is_leaf=_is_zero)
+    if any(not _is_zero(leaf) for leaf in leaves):
+        prim_leaves = jax.tree_util.tree_leaves(model)
+        filled = [jnp.zeros_like(p) if _is_zero(t) else t for p, t in zip(prim_leaves, leaves)]
+        dm = jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(model), filled)
+        _, dvm = jax.jvp(lambda m: _skin_autodiff(m, pose), (model,), (dm,))
+        dv = dv + dvm
+    return v, dv
+
+
+skin.defjvp(_skin_jvp, symbolic_zeros=True)
 
 
 def _blend(model: HandModel, kin: Kinematics):
