@@ -1,0 +1,912 @@
+"""Octree shape from silhouette: N calibrated masks -> a voxel model (the paper's section 3).
+
+The workspace is a cube (``center``, edge ``size`` mm; the paper's 512 mm by default). Level
+by level, every GRAY octant is split into 8 children and each child is projected into every
+view and classified against the silhouettes:
+
+* WHITE  - its rectangle holds no hand pixel in some view (carved away);
+* BLACK  - its rectangle lies inside the image and holds only hand pixels in every view;
+* GRAY   - otherwise; split again at the next level.
+
+The voxel model is BLACK (any level) union GRAY (last level). Octant edge at level ``L`` is
+``size / 2**L``: 8 mm at L6, 4 mm at L7, 2 mm at L8 for the 512 mm root.
+
+**The octant test** (shared by the octree, :func:`carve_dense` and :func:`carve_numpy`): the
+8 corners of the octant are projected (OpenCV model, distortion included) and their bounding
+rectangle ``[umin, umax] x [vmin, vmax]`` is widened by ``pad`` pixels on each side; every
+pixel whose square (centre at integer coordinates, side 1) meets the widened rectangle is
+counted, by 4 look-ups in a summed-area table of the mask. Why it is conservative:
+
+* without distortion, the image of a convex cube is the convex hull of its projected
+  corners, so the rectangle contains the octant's whole image; with distortion the image of
+  the hull can bulge out of the corners' rectangle by at most ``M d**2 / 2`` px (``d``: the
+  octant's extent in normalised coordinates, ``M``: the largest second derivative of the
+  distortion map over the image, estimated per camera), and that bulge is added to the pad.
+  The pad of a level also holds the bulges of all finer levels, so that a child's rectangle
+  always lies in its parent's: the octree then equals the dense carve voxel for voxel;
+* the default ``pad = 1`` px absorbs the masks' rasterisation: a hand that covers part of a
+  pixel without covering its centre, and sub-pixel calibration error;
+* parts of an octant that fall outside the image count as *not hand*: such an octant can be
+  WHITE or GRAY but never BLACK. Every view must therefore see the whole hand (a camera that
+  sees hand pixels outside the workspace's projection is reported, see :func:`carve`);
+* an octant that reaches behind a camera (a corner at depth <= 1 mm) gets the whole image as
+  its rectangle (never WHITE by that view, never BLACK).
+
+The octree works on static shapes: a fixed capacity of GRAY octants per level (see
+:func:`default_capacity`); a level that needs more raises :class:`CarveError` naming the
+level, the capacity and the count (never a silent drop). Octants are kept in Morton order
+(children follow their parent), so neighbouring octants hit neighbouring table entries.
+
+Summed-area tables are made on the host by OpenCV (``cv2.integral``, ~0.05 ms a VGA mask)
+into an aligned buffer that JAX reads without a copy; everything after that is one jitted
+XLA computation per static configuration (views, image size, level, capacities).
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import math
+import sys
+import threading
+import time
+from typing import Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .camera import Camera
+from .errors import CarveError, SilhouetteError
+
+__all__ = [
+    "WHITE",
+    "GRAY",
+    "BLACK",
+    "UNUSED",
+    "VoxelModel",
+    "carve",
+    "carve_batch",
+    "carve_dense",
+    "carve_numpy",
+    "default_capacity",
+    "summed_area_tables",
+    "workspace_bounds",
+    "trace_count",
+]
+
+WHITE, GRAY, BLACK, UNUSED = 0, 1, 2, -1
+MAX_LEVEL = 9
+_NEAR = 1.0  # mm: an octant corner closer to a camera plane than this counts as behind it
+_COORD_BITS = 10  # packed octant code: x | y << 10 | z << 20 (levels <= 10)
+_CHILD_BITS = np.array([[(c >> 2) & 1, (c >> 1) & 1, c & 1] for c in range(8)], np.int32)
+_GRID27 = np.array([[a, b, c] for a in range(3) for b in range(3) for c in range(3)], np.int32)
+
+_TRACES = {"carve": 0, "dense": 0}
+
+
+def trace_count(kind: str = "carve") -> int:
+    """How many times the jitted core ``kind`` (``"carve"`` or ``"dense"``) was traced; a
+    test uses it to check that carving the same shapes twice compiles once."""
+    return _TRACES[kind]
+
+
+# --------------------------------------------------------------------------- the model
+
+
+class VoxelModel(eqx.Module):
+    """The carved octree and the voxel model it describes.
+
+    Per level ``l = 1..level`` the octree keeps the octants that were tested there (the 8
+    children of each GRAY octant of level ``l - 1``), in fixed-capacity arrays:
+
+    * ``parents[l - 1]``: ``(capacity[l - 1],)`` int32 packed codes (``x | y << 10 | z << 20``,
+      integer octant coordinates at level ``l - 1``) of the GRAY parents, padded with 0;
+    * ``colours[l - 1]``: ``(capacity[l - 1], 8)`` int8 colour of each child
+      (:data:`WHITE`, :data:`GRAY`, :data:`BLACK`; :data:`UNUSED` in padding rows). Child
+      ``c`` of parent ``p`` has coordinates ``2 p + ((c >> 2) & 1, (c >> 1) & 1, c & 1)``.
+
+    ``counts``: ``(level + 1, 3)`` int32, the number of BLACK, GRAY, WHITE octants per level
+    (row 0 is the root, always GRAY); these are true counts even when a level overflowed.
+    ``origin``: ``(3,)`` the workspace's minimum corner (mm); ``size``: ``()`` its edge (mm).
+    Integer voxel ``[i, j, k]`` of the finest level spans ``origin + voxel_size * [i, j, k]``
+    to ``+ voxel_size``, along world x, y, z.
+
+    A model from :func:`carve_batch` has a leading frame axis on every array; take one frame
+    with :meth:`frame`. Host-side methods (:meth:`occupancy`, :meth:`centers`,
+    :meth:`to_trimesh`, :meth:`octants`) work on one frame and return NumPy arrays.
+    """
+
+    parents: tuple
+    colours: tuple
+    counts: jax.Array
+    origin: jax.Array
+    size: jax.Array
+    level: int = eqx.field(static=True)
+    capacity: tuple = eqx.field(static=True)
+
+    # -- geometry
+    @property
+    def voxel_size(self) -> float:
+        """Edge of a finest-level voxel in mm (``size / 2**level``)."""
+        return float(np.asarray(self.size).reshape(-1)[0]) / 2 ** self.level
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        """Shape of the dense finest grid, ``(2**level,) * 3``."""
+        n = 2 ** self.level
+        return (n, n, n)
+
+    @property
+    def batch_shape(self) -> tuple:
+        return tuple(self.counts.shape[:-2])
+
+    def frame(self, b: int) -> "VoxelModel":
+        """Frame ``b`` of a batched model (from :func:`carve_batch`)."""
+        if not self.batch_shape:
+            raise CarveError("frame(): this VoxelModel has no frame axis")
+        return jax.tree.map(lambda x: x[b], self)
+
+    def _single(self, what):
+        if self.batch_shape:
+            raise CarveError(f"{what}: this VoxelModel holds {self.batch_shape[0]} frames; "
+                             "take one with vm.frame(b)")
+
+    # -- counts
+    @property
+    def n_black(self) -> np.ndarray:
+        return np.asarray(self.counts[..., 0])
+
+    @property
+    def n_gray(self) -> np.ndarray:
+        return np.asarray(self.counts[..., 1])
+
+    @property
+    def n_white(self) -> np.ndarray:
+        return np.asarray(self.counts[..., 2])
+
+    def count_table(self) -> list[dict]:
+        """Per level: ``{"level", "edge_mm", "black", "gray", "white", "capacity"}``."""
+        self._single("count_table()")
+        c = np.asarray(self.counts)
+        edge = float(np.asarray(self.size))
+        rows = []
+        for lv in range(self.level + 1):
+            rows.append({"level": lv, "edge_mm": edge / 2 ** lv, "black": int(c[lv, 0]),
+                         "gray": int(c[lv, 1]), "white": int(c[lv, 2]),
+                         "capacity": self.capacity[lv] if lv < self.level else None})
+        return rows
+
+    @property
+    def n_occupied(self) -> int:
+        """Number of occupied finest voxels (BLACK of every level, expanded, plus GRAY of the
+        last level)."""
+        self._single("n_occupied")
+        c = np.asarray(self.counts, dtype=np.int64)
+        return int(sum(c[lv, 0] * 8 ** (self.level - lv) for lv in range(self.level + 1)) + c[-1, 1])
+
+    # -- the octree, level by level
+    def octants(self, level: int) -> tuple[np.ndarray, np.ndarray]:
+        """The octants tested at ``level`` (1..``self.level``): ``(coords (M, 3) int, colour
+        (M,) int8)``, integer coordinates at that level, padding removed."""
+        self._single("octants()")
+        if not 1 <= level <= self.level:
+            raise CarveError(f"octants(level={level}): level must be in 1..{self.level}")
+        par = _unpack_np(np.asarray(self.parents[level - 1]))
+        col = np.asarray(self.colours[level - 1])
+        coords = (2 * par[:, None, :] + _CHILD_BITS[None]).reshape(-1, 3)
+        col = col.reshape(-1)
+        keep = col != UNUSED
+        return coords[keep], col[keep]
+
+    def occupancy(self) -> np.ndarray:
+        """Dense finest-level occupancy (BLACK u GRAY), ``bool (2**L, 2**L, 2**L)`` indexed
+        ``[i, j, k]`` along world x, y, z from the workspace's minimum corner."""
+        self._single("occupancy()")
+        occ = np.zeros((1, 1, 1), bool)
+        for lv in range(1, self.level + 1):
+            occ = occ.repeat(2, 0).repeat(2, 1).repeat(2, 2)
+            coords, col = self.octants(lv)
+            sel = (col == BLACK) | ((col == GRAY) if lv == self.level else False)
+            c = coords[sel]
+            occ[c[:, 0], c[:, 1], c[:, 2]] = True
+        return occ
+
+    def indices(self) -> np.ndarray:
+        """``(M, 3)`` integer ``[i, j, k]`` of the occupied finest voxels (C order)."""
+        return np.argwhere(self.occupancy())
+
+    def centers(self) -> np.ndarray:
+        """``(M, 3)`` float32 centres (mm, world) of the occupied finest voxels."""
+        ijk = self.indices()
+        return (np.asarray(self.origin, np.float64) + (ijk + 0.5) * self.voxel_size).astype(np.float32)
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Axis-aligned bounds (mm) of the occupied voxels, ``(lo (3,), hi (3,))``; raises
+        :class:`CarveError` for an empty model."""
+        ijk = self.indices()
+        if len(ijk) == 0:
+            raise CarveError("bounds(): the voxel model is empty")
+        o = np.asarray(self.origin, np.float64)
+        return o + ijk.min(0) * self.voxel_size, o + (ijk.max(0) + 1) * self.voxel_size
+
+    def to_trimesh(self, method: str = "boxes"):
+        """A ``trimesh.Trimesh`` of the model in world mm: ``"boxes"`` (the exposed faces of
+        the occupied voxels, watertight) or ``"marching_cubes"`` (needs scikit-image)."""
+        import trimesh
+
+        self._single("to_trimesh()")
+        occ = self.occupancy()
+        h = self.voxel_size
+        o = np.asarray(self.origin, np.float64)
+        if not occ.any():
+            return trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), np.int64))
+        if method == "marching_cubes":
+            try:
+                from skimage.measure import marching_cubes
+            except ImportError:
+                raise CarveError("to_trimesh(method='marching_cubes') needs scikit-image; "
+                                 "use method='boxes'") from None
+            verts, faces, _, _ = marching_cubes(np.pad(occ, 1).astype(np.float32), 0.5)
+            return trimesh.Trimesh(o + (verts - 0.5) * h, faces[:, ::-1])
+        if method != "boxes":
+            raise CarveError(f"to_trimesh: unknown method {method!r}; use 'boxes' or 'marching_cubes'")
+        return _box_mesh(occ, o, h)
+
+
+def _box_mesh(occ, origin, h):
+    import trimesh
+
+    p = np.pad(occ, 1)
+    quads = []
+    # For each axis and side: faces between an occupied cell and an empty neighbour.
+    for ax in range(3):
+        for side in (0, 1):
+            nb = np.roll(p, -1 if side else 1, axis=ax)
+            cells = np.argwhere(p & ~nb) - 1  # back to unpadded indices
+            if not len(cells):
+                continue
+            u, w = [a for a in range(3) if a != ax]
+            base = cells.astype(np.float64)
+            base[:, ax] += side
+            c = np.repeat(base[:, None, :], 4, axis=1)
+            c[:, 1, u] += 1
+            c[:, 2, u] += 1
+            c[:, 2, w] += 1
+            c[:, 3, w] += 1
+            # Orient outward: the (u, w) winding is right-handed about +ax when side == 1.
+            sign = (1 if side else -1) * (1 if (w - u) % 3 == 1 else -1)
+            if sign < 0:
+                c = c[:, ::-1]
+            quads.append(c)
+    q = np.concatenate(quads)
+    verts = origin + q.reshape(-1, 3) * h
+    idx = np.arange(len(q) * 4).reshape(-1, 4)
+    faces = np.concatenate([idx[:, [0, 1, 2]], idx[:, [0, 2, 3]]])
+    mesh = trimesh.Trimesh(verts, faces, process=False)
+    mesh.merge_vertices()
+    return mesh
+
+
+def _unpack_np(code):
+    m = (1 << _COORD_BITS) - 1
+    return np.stack([code & m, (code >> _COORD_BITS) & m, (code >> 2 * _COORD_BITS) & m], -1).astype(np.int64)
+
+
+def _unpack(code):
+    m = (1 << _COORD_BITS) - 1
+    return jnp.stack([code & m, (code >> _COORD_BITS) & m, (code >> 2 * _COORD_BITS) & m], -1)
+
+
+def _pack(xyz):
+    return xyz[..., 0] | (xyz[..., 1] << _COORD_BITS) | (xyz[..., 2] << 2 * _COORD_BITS)
+
+
+# --------------------------------------------------------------------------- capacity
+
+
+def default_capacity(level: int, *, size: float = 512.0, area_mm2: float = 1.6e5) -> tuple[int, ...]:
+    """Default GRAY capacity per level ``0..level-1`` (level ``level`` keeps no GRAY list).
+
+    A GRAY octant straddles the visual hull's surface, so their number grows like the hull's
+    area over the octant's face: ``capacity[l] = min(8**l, ceil(4 * area_mm2 / edge_l**2))``,
+    rounded up to a multiple of 64, with ``area_mm2`` a generous bound on a hand's visual-hull
+    area (an open hand's hull measures about 6e4 mm^2; a fist less). The last level's work
+    is ``8 * capacity[level - 1]`` octants, so this is also what the carve costs.
+    """
+    if not 1 <= int(level) <= MAX_LEVEL:
+        raise CarveError(f"level must be in 1..{MAX_LEVEL}, got {level}")
+    caps = [1]
+    for lv in range(1, int(level)):
+        edge = size / 2 ** lv
+        c = min(8 ** lv, int(math.ceil(4.0 * area_mm2 / edge ** 2)))
+        caps.append(min(8 ** lv, -(-c // 64) * 64))
+    return tuple(caps)
+
+
+def _resolve_capacity(capacity, level, size):
+    if capacity is None:
+        return default_capacity(level, size=size)
+    if isinstance(capacity, (int, np.integer)):
+        # A single number is the capacity of the last GRAY level; coarser levels scale by 1/4.
+        caps = [1]
+        for lv in range(1, level):
+            c = int(math.ceil(int(capacity) / 4 ** (level - 1 - lv)))
+            caps.append(min(8 ** lv, max(8, c)))
+        return tuple(caps)
+    caps = tuple(int(c) for c in capacity)
+    if len(caps) != level:
+        raise CarveError(f"capacity: expected {level} numbers (GRAY capacity of levels 0..{level - 1}), "
+                         f"got {len(caps)}")
+    if caps[0] != 1 or any(c < 1 for c in caps):
+        raise CarveError(f"capacity: level 0 holds the root (capacity 1) and every level needs >= 1, got {caps}")
+    return caps
+
+
+# --------------------------------------------------------------------------- summed-area tables
+
+
+_BUFFERS = threading.local()
+
+
+def _aligned_empty(shape, dtype, align=64):
+    n = int(np.prod(shape)) * np.dtype(dtype).itemsize
+    raw = np.empty(n + align, np.uint8)
+    off = (-raw.ctypes.data) % align
+    return raw[off:off + n].view(dtype).reshape(shape)
+
+
+def _binary_u8(masks: np.ndarray) -> np.ndarray:
+    if masks.dtype == np.bool_:
+        return masks.view(np.uint8)
+    if masks.dtype == np.uint8:
+        return np.minimum(masks, 1)  # {0, 255} captures and arbitrary non-zero labels -> {0, 1}
+    return (masks != 0).view(np.uint8)
+
+
+def summed_area_tables(masks, *, out=None) -> np.ndarray:
+    """Summed-area tables of binary masks: ``(..., H, W)`` (non-zero = hand) ->
+    ``(..., H + 1, W + 1)`` int32 with ``S[y, x] = #hand pixels in rows < y, columns < x``.
+    Made by ``cv2.integral`` into a 64-byte aligned buffer (``out`` to reuse one)."""
+    import cv2
+
+    m = _binary_u8(np.ascontiguousarray(masks))
+    lead, (H, W) = m.shape[:-2], m.shape[-2:]
+    flat = m.reshape(-1, H, W)
+    if out is None:
+        out = _aligned_empty((*lead, H + 1, W + 1), np.int32)
+    o = out.reshape(-1, H + 1, W + 1)
+    for i in range(flat.shape[0]):
+        cv2.integral(flat[i], sum=o[i], sdepth=cv2.CV_32S)
+    return out
+
+
+def _reused_sat(masks):
+    # One reusable aligned buffer per thread and shape: a fresh 5 MB buffer costs ~0.3 ms of
+    # page faults. Safe because carve() waits for its result before it returns.
+    key = masks.shape
+    bufs = getattr(_BUFFERS, "d", None)
+    if bufs is None:
+        bufs = _BUFFERS.d = {}
+    buf = bufs.get(key)
+    if buf is None:
+        if len(bufs) > 8:
+            bufs.clear()
+        buf = bufs[key] = _aligned_empty((*key[:-2], key[-2] + 1, key[-1] + 1), np.int32)
+    return summed_area_tables(masks, out=buf)
+
+
+# --------------------------------------------------------------------------- the octant test
+
+
+def _cam_arrays(cams):
+    return (jnp.stack([c.K for c in cams]), jnp.stack([c.dist for c in cams]),
+            jnp.stack([c.R for c in cams]), jnp.stack([c.t for c in cams]))
+
+
+def _distort_to_pixels(xc, yc, z, K, dist, e):
+    zs = jnp.where(z > _NEAR, z, _NEAR)
+    x, y = xc / zs, yc / zs
+    k1, k2, p1, p2, k3 = (dist[:, i][e] for i in range(5))
+    r2 = x * x + y * y
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+    yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+    u = K[:, 0, 0][e] * xd + K[:, 0, 1][e] * yd + K[:, 0, 2][e]
+    v = K[:, 1, 1][e] * yd + K[:, 1, 2][e]
+    return u, v
+
+
+def _project(X, K, dist, R, t):
+    """World points ``X (..., 3)`` -> per view ``(u, v, z)`` each ``(N, ...)``, written out
+    component by component so that XLA fuses it into one loop."""
+    e = (slice(None),) + (None,) * (X.ndim - 1)
+    x0, x1, x2 = X[..., 0][None], X[..., 1][None], X[..., 2][None]
+    xc = R[:, 0, 0][e] * x0 + R[:, 0, 1][e] * x1 + R[:, 0, 2][e] * x2 + t[:, 0][e]
+    yc = R[:, 1, 0][e] * x0 + R[:, 1, 1][e] * x1 + R[:, 1, 2][e] * x2 + t[:, 1][e]
+    z = R[:, 2, 0][e] * x0 + R[:, 2, 1][e] * x1 + R[:, 2, 2][e] * x2 + t[:, 2][e]
+    u, v = _distort_to_pixels(xc, yc, z, K, dist, e)
+    return u, v, z
+
+
+def _materialise(pred, f, *args):
+    """``f(*args)`` computed into buffers of its own. XLA CPU fuses cheap-looking producers
+    into every gather that reads them, re-evaluating (scalar, per gathered element) the
+    whole projection for each of the four look-ups; the branch of a conditional is a fusion
+    boundary. ``pred`` is always true at run time but unknown to the compiler."""
+    zeros = lambda *a: jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(f, *a))
+    return jax.lax.cond(pred, f, zeros, *args)
+
+
+def _rect_indices(umin, umax, vmin, vmax, front, pad, H, W):
+    """Integer rectangles of octants from their projected corner bounds, each ``(N, ...)``;
+    ``pad`` ``(N,)`` px. Returns ``(row0, row1, x0, x1, inside)``: flat offsets of the first
+    and one-past-last rows in the stacked summed-area tables, the column range, and whether
+    the widened rectangle lies wholly inside the image (and in front of the camera)."""
+    e = (slice(None),) + (None,) * (umin.ndim - 1)
+    pad = pad[e]
+    lo = -2.0
+    # Pixel j covers [j - 0.5, j + 0.5): the widened interval [a, b] meets j in
+    # floor(a + 0.5) .. floor(b + 0.5).
+    x0 = jnp.floor(jnp.clip(umin - pad + 0.5, lo, W + 2.0)).astype(jnp.int32)
+    x1 = jnp.floor(jnp.clip(umax + pad + 0.5, lo, W + 2.0)).astype(jnp.int32) + 1
+    y0 = jnp.floor(jnp.clip(vmin - pad + 0.5, lo, H + 2.0)).astype(jnp.int32)
+    y1 = jnp.floor(jnp.clip(vmax + pad + 0.5, lo, H + 2.0)).astype(jnp.int32) + 1
+    inside = front & (x0 >= 0) & (y0 >= 0) & (x1 <= W) & (y1 <= H)
+    x0 = jnp.where(front, jnp.clip(x0, 0, W), 0)
+    x1 = jnp.where(front, jnp.clip(x1, 0, W), W)
+    y0 = jnp.where(front, jnp.clip(y0, 0, H), 0)
+    y1 = jnp.where(front, jnp.clip(y1, 0, H), H)
+    n = umin.shape[0]
+    base = (jnp.arange(n, dtype=jnp.int32) * ((H + 1) * (W + 1)))[e]
+    return base + y0 * (W + 1), base + y1 * (W + 1), x0, x1, inside
+
+
+def _rect_colour(rects, sat_flat, W):
+    """Colour (``(...)`` int8) and per-view hand-pixel sums (``(N, ...)``) from
+    :func:`_rect_indices`: 4 summed-area look-ups per view."""
+    r0, r1, x0, x1, inside = rects
+    g = lambda i: sat_flat.at[i].get(mode="promise_in_bounds")
+    s = g(r1 + x1) - g(r0 + x1) - g(r1 + x0) + g(r0 + x0)
+    area = (x1 - x0) * ((r1 - r0) // (W + 1))
+    # Unrolled over views: a reduction over the (major) view axis compiles to a slow loop.
+    white = functools.reduce(jnp.logical_or, [s[i] == 0 for i in range(s.shape[0])])
+    black = functools.reduce(jnp.logical_and, [inside[i] & (s[i] == area[i]) for i in range(s.shape[0])])
+    colour = jnp.where(white, WHITE, jnp.where(black, BLACK, GRAY)).astype(jnp.int8)
+    return colour, s
+
+
+def _window(a, op):
+    """2x2x2 windows of a ``(N, 3, 3, 3, P)`` corner grid -> ``(N, 8, P)`` child values."""
+    a = op(a[:, :-1], a[:, 1:])
+    a = op(a[:, :, :-1], a[:, :, 1:])
+    a = op(a[:, :, :, :-1], a[:, :, :, 1:])
+    return a.reshape(a.shape[0], 8, a.shape[-1])
+
+
+def _classify_children(parent_xyz, level, origin, size, cams, pad, sat_flat, H, W):
+    """Colour ``(8, P)`` of the 8 children (at ``level``) of parents ``(P, 3)`` int32 (at
+    ``level - 1``): the 3x3x3 corners of the children are projected once and each child's
+    rectangle is the min/max over its 8. Arrays keep the octant axis minor (contiguous), so
+    every step is a vectorised loop over octants."""
+    K, dist, R, t = cams
+    h = size / (2 ** level)
+    k3 = jnp.arange(3, dtype=jnp.int32)[:, None]
+    # Corner world coordinates along each axis, (3, P): the same expression for every level
+    # and carver, so that shared corners round identically.
+    gx, gy, gz = (origin[i] + (2 * parent_xyz[:, i][None] + k3).astype(jnp.float32) * h for i in range(3))
+    e = (slice(None), None, None)
+
+    def cam_axis(row):  # camera-frame coordinate ``row`` on the (N, 3, 3, 3, P) grid
+        ax = R[:, row, 0][e] * gx[None]  # (N, 3, P) along x
+        ay = R[:, row, 1][e] * gy[None]
+        az = R[:, row, 2][e] * gz[None]
+        return (ax[:, :, None, None] + ay[:, None, :, None]) + (az[:, None, None, :] + t[:, row][:, None, None, None, None])
+
+    xc, yc, z = cam_axis(0), cam_axis(1), cam_axis(2)
+    u, v = _distort_to_pixels(xc, yc, z, K, dist, (slice(None), None, None, None, None))
+    # Depth is linear: its minimum over a child box sits at the corner picked by signs.
+    bits = jnp.asarray(_CHILD_BITS.T)[:, :, None]  # (3, 8, 1)
+    cmin = [gx[0][None] + bits[0] * h, gy[0][None] + bits[1] * h, gz[0][None] + bits[2] * h]  # (8, P)
+    r2 = R[:, 2, :]
+    zmin = (r2[:, 0, None, None] * cmin[0][None] + r2[:, 1, None, None] * cmin[1][None]
+            + r2[:, 2, None, None] * cmin[2][None] + t[:, 2, None, None]
+            + h * jnp.sum(jnp.minimum(r2, 0.0), axis=1)[:, None, None])
+    rects = _materialise(size > 0, lambda u, v, zmin, pad: _rect_indices(
+        _window(u, jnp.minimum), _window(u, jnp.maximum), _window(v, jnp.minimum),
+        _window(v, jnp.maximum), zmin > _NEAR, pad, H, W), u, v, zmin, pad)
+    return _rect_colour(rects, sat_flat, W)[0]
+
+
+def _distortion_pads(cams, origin, size, base_pad, level, H, W):
+    """Pads ``(level + 1, N)`` px: ``base_pad`` plus, summed over this and every finer level,
+    the distortion bulge bound ``M d**2 / 2`` (0 without distortion)."""
+    K, dist, R, t = cams
+    n = K.shape[0]
+    # M: largest |second derivative| of the normalised -> pixel map over the image (sampled
+    # on a grid 20% larger than the undistorted image, with a 1.5x safety factor).
+    fx, fy, cx, cy, s = K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2], K[:, 0, 1]
+    gu = jnp.linspace(-0.2 * W, 1.2 * W, 9)
+    gv = jnp.linspace(-0.2 * H, 1.2 * H, 9)
+    uu, vv = jnp.meshgrid(gu, gv)
+    yn = (vv[None] - cy[:, None, None]) / fy[:, None, None]
+    xn = (uu[None] - cx[:, None, None] - s[:, None, None] * yn) / fx[:, None, None]
+
+    def pix(q, k, d):
+        x, y = q[0], q[1]
+        k1, k2, p1, p2, k3 = d
+        r2 = x * x + y * y
+        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+        yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+        return jnp.stack([k[0, 0] * xd + k[0, 1] * yd, k[1, 1] * yd])
+
+    hess = jax.vmap(lambda k, d, q: jax.vmap(lambda qq: jax.hessian(pix)(qq, k, d))(q))(
+        K, dist, jnp.stack([xn, yn], -1).reshape(n, -1, 2))  # (N, 81, 2, 2, 2)
+    M = 1.5 * jnp.max(jnp.sqrt(jnp.sum(hess ** 2, axis=(-2, -1))), axis=(1, 2))  # (N,)
+    rho = jnp.max(jnp.sqrt(xn ** 2 + yn ** 2), axis=(1, 2))
+    corners = origin + size * jnp.asarray(_CHILD_BITS, jnp.float32)
+    zc = corners @ R[:, 2, :].T + t[:, 2]  # (8, N) depths of the workspace corners
+    zmin = jnp.min(zc, axis=0)
+    bulge = []
+    for lv in range(level + 1):
+        h = size / 2 ** lv
+        d = math.sqrt(6.0) * (1.0 + rho) * h / jnp.maximum(zmin, h)
+        bulge.append(jnp.where(M > 0, 0.5 * M * d * d, 0.0))
+    bulge = jnp.stack(bulge)  # (level + 1, N)
+    acc = jnp.cumsum(bulge[::-1], axis=0)[::-1]
+    return base_pad + acc
+
+
+# --------------------------------------------------------------------------- the jitted core
+
+
+def _root_diag(cams, origin, size, pad, sat_flat, H, W):
+    """Per view: (hand pixels, hand pixels outside the workspace's projected rectangle,
+    pixels of that rectangle inside the image, workspace wholly in front of the camera)."""
+    K, dist, R, t = cams
+    X = origin + size * jnp.asarray(_CHILD_BITS, jnp.float32)  # (8, 3)
+    u, v, z = _project(X, K, dist, R, t)
+    m = lambda a, f: f(a, axis=-1)
+    front = jnp.min(z, axis=-1) > _NEAR
+    rects = _rect_indices(m(u, jnp.min), m(u, jnp.max), m(v, jnp.min), m(v, jnp.max), front, pad, H, W)
+    _, s = _rect_colour(rects, sat_flat, W)
+    n = K.shape[0]
+    total = sat_flat.reshape(n, -1)[:, -1]
+    r0, r1, x0, x1, _ = rects
+    seen = jnp.where(front, (x1 - x0) * ((r1 - r0) // (W + 1)), H * W).astype(jnp.int32)
+    return jnp.stack([total, jnp.where(front, total - s, 0), seen, front.astype(jnp.int32)], -1)
+
+
+def _carve_core(sat, K, dist, R, t, origin, size, base_pad, *, level, capacity, H, W):
+    _TRACES["carve"] += 1
+    cams = (K, dist, R, t)
+    sat_flat = sat.reshape(-1)
+    pads = _distortion_pads(cams, origin, size, base_pad, level, H, W)
+    parents = jnp.zeros((1,), jnp.int32)  # the root, code 0
+    n_par = jnp.int32(1)
+    out_par, out_col, counts = [], [], [jnp.array([0, 1, 0], jnp.int32)]
+    bits = jnp.asarray(_CHILD_BITS)
+    for lv in range(1, level + 1):
+        cap_in = capacity[lv - 1]
+        xyz = _unpack(parents)
+        colour = _classify_children(xyz, lv, origin, size, cams, pads[lv], sat_flat, H, W)  # (8, P)
+        valid = jnp.arange(cap_in) < n_par
+        colour = jnp.where(valid[None, :], colour, jnp.int8(UNUSED))
+        out_par.append(parents)
+        out_col.append(colour.T)
+        gray = colour == GRAY
+        counts.append(jnp.stack([jnp.sum(colour == BLACK), jnp.sum(gray), jnp.sum(colour == WHITE)]).astype(jnp.int32))
+        if lv < level:
+            cap = capacity[lv]
+            # Stable compaction of the GRAY children (keeps Morton order): exclusive prefix
+            # sums over parents, then within each parent's 8 children.
+            g = gray.astype(jnp.int32)
+            per = jnp.sum(g, axis=0)
+            start = jnp.cumsum(per) - per
+            rank = jnp.asarray(np.tril(np.ones((8, 8), np.int32), -1)) @ g  # exclusive, over children
+            pos = jnp.where(gray, start[None, :] + rank, cap)
+            child = _pack(2 * xyz[None, :, :] + bits[:, None, :])
+            parents = jnp.zeros((cap,), jnp.int32).at[pos.reshape(-1)].set(child.reshape(-1), mode="drop")
+            n_par = jnp.minimum(jnp.sum(per), cap)
+    diag = _root_diag(cams, origin, size, pads[0], sat_flat, H, W)
+    vm = VoxelModel(tuple(out_par), tuple(out_col), jnp.stack(counts), origin, size,
+                    level=level, capacity=tuple(capacity))
+    return vm, diag
+
+
+@functools.lru_cache(maxsize=64)
+def _core_fn(level, capacity, H, W, batched):
+    f = functools.partial(_carve_core, level=level, capacity=capacity, H=H, W=W)
+    if batched:
+        f = jax.vmap(f, in_axes=(0, None, None, None, None, None, None, None))
+    return jax.jit(f)
+
+
+# --------------------------------------------------------------------------- the public API
+
+
+def workspace_bounds(center=(0.0, 0.0, 0.0), size=512.0) -> tuple[np.ndarray, float]:
+    """``(origin (3,), size)``: the minimum corner and edge (mm) of a workspace cube, checked."""
+    c = np.asarray(center, dtype=np.float64).reshape(-1)
+    if c.shape != (3,) or not np.all(np.isfinite(c)):
+        raise CarveError(f"workspace center must be 3 finite numbers (mm), got {center!r}")
+    s = float(size)
+    if not math.isfinite(s) or s <= 0:
+        raise CarveError(f"workspace size must be a finite edge > 0 mm, got {size!r}")
+    return c - s / 2, s
+
+
+def _check_inputs(masks, cameras, level, batched):
+    if isinstance(cameras, Camera):
+        raise CarveError("cameras: pass a list of Camera (one per view), not one Camera")
+    cameras = list(cameras)
+    if not cameras or not all(isinstance(c, Camera) for c in cameras):
+        raise CarveError("cameras: expected a non-empty list of jaxhand Camera")
+    if not isinstance(level, (int, np.integer)) or not 1 <= level <= MAX_LEVEL:
+        raise CarveError(f"level must be an integer in 1..{MAX_LEVEL}, got {level!r}")
+    m = np.asarray(masks)
+    want = 4 if batched else 3
+    if m.ndim != want:
+        what = "(B, N, H, W)" if batched else "(N, H, W)"
+        raise SilhouetteError(f"masks: expected shape {what}, got {m.shape}")
+    n, H, W = m.shape[-3:]
+    if n != len(cameras):
+        raise SilhouetteError(f"masks: {n} views but {len(cameras)} cameras")
+    for c in cameras:
+        if (c.width, c.height) != (W, H):
+            raise SilhouetteError(f"masks: images are {W}x{H} but camera {c.name!r} is {c.width}x{c.height}")
+    if m.dtype.kind not in "biuf":
+        raise SilhouetteError(f"masks: dtype {m.dtype} is not boolean or numeric")
+    if m.dtype.kind == "f" and not np.all(np.isfinite(m)):
+        bad = np.argwhere(~np.isfinite(m).reshape(-1, n, H * W).all(-1))[0]
+        raise SilhouetteError(f"masks: NaN or inf in view {cameras[bad[-1]].name!r}"
+                              + (f" of frame {bad[0]}" if batched else ""))
+    return m, cameras, H, W
+
+
+def _check_diag(vm, diag, cameras, level, capacity, origin, size, allow_empty, frame=None):
+    where = "" if frame is None else f"frame {frame}: "
+    counts = np.asarray(vm.counts)
+    d = np.asarray(diag)
+    for v, cam in enumerate(cameras):
+        total, outside, seen, front = (int(x) for x in d[v])
+        if not front:
+            raise CarveError(f"{where}camera {cam.name!r}: part of the workspace (centre "
+                             f"{np.round(origin + size / 2, 1).tolist()} mm, edge {size:g} mm) is behind "
+                             "or at the camera; shrink or move the workspace")
+        if seen == 0:
+            raise CarveError(f"{where}camera {cam.name!r} does not see the workspace (centre "
+                             f"{np.round(origin + size / 2, 1).tolist()} mm, edge {size:g} mm)")
+        if outside > 0:
+            raise CarveError(f"{where}camera {cam.name!r}: {outside} of {total} hand pixels lie outside the "
+                             f"projection of the workspace (centre {np.round(origin + size / 2, 1).tolist()} mm, "
+                             f"edge {size:g} mm): the workspace does not contain the hand")
+    for lv in range(1, level):
+        need = int(counts[lv, 1])
+        if need > capacity[lv]:
+            raise CarveError(f"{where}octree overflow at level {lv} ({size / 2 ** lv:g} mm octants): {need} GRAY "
+                             f"octants, capacity {capacity[lv]}; pass a larger capacity= (e.g. "
+                             f"capacity={_suggest(need, lv, level)}) or check the masks (a mask that covers "
+                             "the whole image makes everything GRAY)")
+    if not allow_empty and counts[:, 0].sum() + counts[-1, 1] == 0:
+        raise CarveError(f"{where}the silhouettes have no common volume in the workspace (centre "
+                         f"{np.round(origin + size / 2, 1).tolist()} mm, edge {size:g} mm): every octant was "
+                         "carved away; check the calibration, the masks and the workspace")
+
+
+def _suggest(need, lv, level):
+    return int(2 * need * 4 ** (level - 1 - lv))
+
+
+def carve(masks, cameras: Sequence[Camera], *, level: int = 7, center=(0.0, 0.0, 0.0),
+          size: float = 512.0, capacity=None, pad: float = 1.0, allow_empty: bool = False) -> VoxelModel:
+    """Carve a voxel model from one frame's silhouettes.
+
+    ``masks``: ``(N, H, W)`` any numeric/bool dtype, non-zero = hand (NumPy or JAX);
+    ``cameras``: the N :class:`Camera` (all ``W x H``); ``level``: finest level 1..9;
+    ``center``/``size``: the workspace cube (mm); ``capacity``: GRAY octants per level
+    (None: :func:`default_capacity`; an int: the capacity of level ``level - 1``, coarser
+    levels scaled by 1/4 a level; or ``level`` ints); ``pad``: widening of each octant's
+    rectangle in px (see the module docstring).
+
+    Raises :class:`SilhouetteError` for malformed masks (shape, size, NaN) and for a view
+    whose mask is empty (unless ``allow_empty``, which returns an empty model), and
+    :class:`CarveError` for an octree overflow (naming the level and capacity), a camera
+    that does not see the workspace or has part of it behind, hand pixels outside the
+    workspace's projection, and silhouettes with no common volume.
+    """
+    m, cameras, H, W = _check_inputs(masks, cameras, level, batched=False)
+    origin, size = workspace_bounds(center, size)
+    caps = _resolve_capacity(capacity, int(level), size)
+    sat = _reused_sat(m)
+    _check_empty(sat, cameras, allow_empty)
+    fn = _core_fn(int(level), caps, H, W, False)
+    vm, diag = fn(jax.device_put(sat, may_alias=True), *_cam_arrays(cameras),
+                  jnp.asarray(origin, jnp.float32), jnp.float32(size), jnp.float32(pad))
+    _check_diag(vm, diag, cameras, int(level), caps, origin, size, allow_empty)
+    return vm
+
+
+def _check_empty(sat, cameras, allow_empty, frames=None):
+    totals = sat[..., -1, -1]
+    if allow_empty:
+        return
+    empty = np.argwhere(totals == 0)
+    if len(empty):
+        e = empty[0]
+        frame = f" of frame {e[0]}" if totals.ndim == 2 else ""
+        raise SilhouetteError(f"mask of camera {cameras[e[-1]].name!r}{frame} is empty (no non-zero pixel): "
+                              "nothing to carve; pass allow_empty=True to get an empty VoxelModel")
+
+
+def carve_batch(masks, cameras: Sequence[Camera], *, level: int = 7, center=(0.0, 0.0, 0.0),
+                size: float = 512.0, capacity=None, pad: float = 1.0, allow_empty: bool = False) -> VoxelModel:
+    """:func:`carve` over frames of the same shapes: ``masks (B, N, H, W)`` -> a VoxelModel
+    with a leading frame axis (take one with ``vm.frame(b)``); one vmapped computation."""
+    m, cameras, H, W = _check_inputs(masks, cameras, level, batched=True)
+    origin, size = workspace_bounds(center, size)
+    caps = _resolve_capacity(capacity, int(level), size)
+    sat = summed_area_tables(m)
+    _check_empty(sat, cameras, allow_empty)
+    fn = _core_fn(int(level), caps, H, W, True)
+    vm, diag = fn(jax.device_put(sat, may_alias=True), *_cam_arrays(cameras),
+                  jnp.asarray(origin, jnp.float32), jnp.float32(size), jnp.float32(pad))
+    for b in range(m.shape[0]):
+        _check_diag(vm.frame(b), diag[b], cameras, int(level), caps, origin, size, allow_empty, frame=b)
+    return vm
+
+
+# --------------------------------------------------------------------------- dense references
+
+
+def _dense_core(sat, K, dist, R, t, origin, size, base_pad, *, level, H, W, chunk):
+    _TRACES["dense"] += 1
+    cams = (K, dist, R, t)
+    sat_flat = sat.reshape(-1)
+    pads = _distortion_pads(cams, origin, size, base_pad, level, H, W)
+    n = 2 ** (level - 1)
+    P = n ** 3
+    ii = jnp.arange(P, dtype=jnp.int32)
+    xyz = jnp.stack([ii // (n * n), (ii // n) % n, ii % n], -1)  # C order over [i, j, k]
+    nchunk = -(-P // chunk)
+    xyz = jnp.pad(xyz, ((0, nchunk * chunk - P), (0, 0))).reshape(nchunk, chunk, 3)
+    col = jax.lax.map(lambda p: _classify_children(p, level, origin, size, cams, pads[level],
+                                                   sat_flat, H, W).T, xyz)
+    col = col.reshape(-1, 8)[:P].reshape(n, n, n, 2, 2, 2)
+    occ = (col != WHITE).transpose(0, 3, 1, 4, 2, 5).reshape(2 * n, 2 * n, 2 * n)
+    return occ
+
+
+@functools.lru_cache(maxsize=16)
+def _dense_fn(level, H, W, chunk):
+    return jax.jit(functools.partial(_dense_core, level=level, H=H, W=W, chunk=chunk))
+
+
+def carve_dense(masks, cameras: Sequence[Camera], *, level: int = 7, center=(0.0, 0.0, 0.0),
+                size: float = 512.0, pad: float = 1.0, chunk: int = 8192) -> jax.Array:
+    """The plain dense JAX reference: every voxel of the finest grid is tested with the same
+    octant test (no hierarchy). Returns the occupancy ``bool (2**L,)*3`` ``[i, j, k]`` along
+    world x, y, z (a JAX array). Memory and time grow as ``8**level``."""
+    m, cameras, H, W = _check_inputs(masks, cameras, level, batched=False)
+    if level < 1:
+        raise CarveError("carve_dense: level must be >= 1")
+    origin, size = workspace_bounds(center, size)
+    sat = summed_area_tables(m)
+    chunk = int(min(chunk, 8 ** (level - 1)))
+    return _dense_fn(int(level), H, W, chunk)(jax.device_put(sat, may_alias=True), *_cam_arrays(cameras),
+                                              jnp.asarray(origin, jnp.float32), jnp.float32(size),
+                                              jnp.float32(pad))
+
+
+def carve_numpy(masks, cameras: Sequence[Camera], *, level: int = 7, center=(0.0, 0.0, 0.0),
+                size: float = 512.0, pad: float = 1.0) -> np.ndarray:
+    """A plain NumPy dense carve (the benchmark's peer; pinhole + distortion, same test with
+    a constant pad, float64): project the ``(2**L + 1)**3`` grid corners, take each voxel's
+    rectangle, look it up in the summed-area tables. Returns ``bool (2**L,)*3``."""
+    m, cameras, H, W = _check_inputs(masks, cameras, level, batched=False)
+    origin, size = workspace_bounds(center, size)
+    sat = summed_area_tables(m)
+    n = 2 ** level
+    h = size / n
+    g = origin[:, None] + h * np.arange(n + 1)[None, :]  # (3, n + 1)
+    occ = np.ones((n, n, n), bool)
+    for v, cam in enumerate(cameras):
+        K, d, R, t = (np.asarray(a, np.float64) for a in (cam.K, cam.dist, cam.R, cam.t))
+        xc = (R[:, 0, None, None, None] * g[0][:, None, None] + R[:, 1, None, None, None] * g[1][None, :, None]
+              + R[:, 2, None, None, None] * g[2][None, None, :] + t[:, None, None, None])
+        z = xc[2]
+        zs = np.maximum(z, _NEAR)
+        x, y = xc[0] / zs, xc[1] / zs
+        r2 = x * x + y * y
+        radial = 1 + r2 * (d[0] + r2 * (d[1] + r2 * d[4]))
+        xd = x * radial + 2 * d[2] * x * y + d[3] * (r2 + 2 * x * x)
+        yd = y * radial + d[2] * (r2 + 2 * y * y) + 2 * d[3] * x * y
+        u = K[0, 0] * xd + K[0, 1] * yd + K[0, 2]
+        vv = K[1, 1] * yd + K[1, 2]
+        del xc, x, y, r2, radial, xd, yd
+
+        def win(a, op):
+            a = op(a[:-1], a[1:])
+            a = op(a[:, :-1], a[:, 1:])
+            return op(a[:, :, :-1], a[:, :, 1:])
+
+        umin, umax, vmin, vmax = win(u, np.minimum), win(u, np.maximum), win(vv, np.minimum), win(vv, np.maximum)
+        front = win(z, np.minimum) > _NEAR
+        x0 = np.where(front, np.clip(np.floor(umin - pad + 0.5), 0, W), 0).astype(np.int64)
+        x1 = np.where(front, np.clip(np.floor(umax + pad + 0.5) + 1, 0, W), W).astype(np.int64)
+        y0 = np.where(front, np.clip(np.floor(vmin - pad + 0.5), 0, H), 0).astype(np.int64)
+        y1 = np.where(front, np.clip(np.floor(vmax + pad + 0.5) + 1, 0, H), H).astype(np.int64)
+        S = sat[v]
+        s = S[y1, x1] - S[y0, x1] - S[y1, x0] + S[y0, x0]
+        occ &= s > 0
+    return occ
+
+
+# --------------------------------------------------------------------------- the command
+
+
+def _format_table(vm, times=None) -> str:
+    rows = vm.count_table()
+    lines = [f"{'level':>5} {'edge mm':>8} {'black':>8} {'gray':>8} {'white':>8} {'capacity':>9}"]
+    for r in rows:
+        cap = "" if r["capacity"] is None else str(r["capacity"])
+        lines.append(f"{r['level']:>5} {r['edge_mm']:>8g} {r['black']:>8} {r['gray']:>8} {r['white']:>8} {cap:>9}")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    """``python -m jaxhand.carve CAPTURE --level 7 --out voxels.ply``: carve one frame (or
+    every frame with ``--all``) of a capture folder, print per-level counts and times and
+    write the voxel mesh (PLY/OBJ/STL/GLB by extension; ``{frame}`` in ``--out`` is replaced
+    by the frame name)."""
+    p = argparse.ArgumentParser(prog="python -m jaxhand.carve", description=main.__doc__.split("\n")[0])
+    p.add_argument("capture", help="capture folder (cameras.json + one folder of masks per camera)")
+    p.add_argument("--level", type=int, default=7, help="finest octree level (default 7: 4 mm at 512 mm)")
+    p.add_argument("--frame", default=None, help="frame name (default: the first)")
+    p.add_argument("--all", action="store_true", help="carve every frame")
+    p.add_argument("--center", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
+                   help="workspace centre in mm (default: cameras.json's workspace, else 0 0 0)")
+    p.add_argument("--size", type=float, default=None, help="workspace edge in mm (default: cameras.json's, else 512)")
+    p.add_argument("--capacity", type=int, default=None, help="GRAY capacity of the last split level")
+    p.add_argument("--mesh", choices=("boxes", "marching_cubes"), default="boxes")
+    p.add_argument("--out", default=None, help="mesh file to write (e.g. voxels.ply)")
+    a = p.parse_args(argv)
+
+    from .errors import JaxhandError
+    from . import io as jio
+
+    try:
+        cap = jio.read_capture(a.capture)
+        ws = cap.workspace or {}
+        center = a.center if a.center is not None else ws.get("center", (0.0, 0.0, 0.0))
+        size = a.size if a.size is not None else ws.get("size", 512.0)
+        frames = cap.frames if a.all else [a.frame if a.frame is not None else cap.frames[0]]
+        for fr in frames:
+            masks = cap.masks(fr)
+            t0 = time.perf_counter()
+            vm = carve(masks, cap.cameras, level=a.level, center=center, size=size, capacity=a.capacity)
+            t1 = time.perf_counter()
+            carve(masks, cap.cameras, level=a.level, center=center, size=size, capacity=a.capacity)
+            t2 = time.perf_counter()
+            print(f"frame {fr}: level {a.level}, voxel {vm.voxel_size:g} mm, {vm.n_occupied} occupied voxels; "
+                  f"carve {1e3 * (t2 - t1):.2f} ms (first call {1e3 * (t1 - t0):.0f} ms incl. compile)")
+            print(_format_table(vm))
+            if a.out:
+                out = a.out.replace("{frame}", str(fr))
+                if len(frames) > 1 and "{frame}" not in a.out:
+                    stem, dot, ext = out.rpartition(".")
+                    out = f"{stem}_{fr}.{ext}" if dot else f"{out}_{fr}"
+                mesh = vm.to_trimesh(a.mesh)
+                ext = out.rpartition(".")[2].lower() or "ply"
+                jio.write_bytes_atomic(out, mesh.export(file_type=ext))
+                print(f"wrote {out} ({len(mesh.vertices)} vertices, {len(mesh.faces)} faces)")
+    except JaxhandError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
