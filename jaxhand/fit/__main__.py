@@ -1,0 +1,238 @@
+"""``python -m jaxhand.fit``: fit the hand to a capture (or the built-in default scene).
+
+Examples::
+
+    python -m jaxhand.fit --method lm                      # default scene, paper rig & pose
+    python -m jaxhand.fit --method paper --level 8
+    python -m jaxhand.fit --capture out/sim --out out/fit --save-mesh --overlay
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import JaxhandError
+
+
+def _parse(argv):
+    ap = argparse.ArgumentParser(prog="python -m jaxhand.fit", description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--method", choices=("paper", "lm"), default=None, help="fitting method (default: config, lm)")
+    ap.add_argument("--objective", choices=("paper", "full"), default=None,
+                    help="lm residuals: 'paper' (outside penalty only) or 'full' (default)")
+    ap.add_argument("--level", type=int, default=None, help="octree level (default 7: 4 mm voxels)")
+    ap.add_argument("--config", default=None, help="a TOML config (configs/default.toml is the default)")
+    ap.add_argument("--capture", default=None, help="capture folder (masks or blue-board colour images); "
+                    "omitted: the built-in default scene")
+    ap.add_argument("--frames", default=None, help="comma-separated frame names or a range a:b (default all)")
+    ap.add_argument("--out", default="out/fit", help="output folder (default out/fit)")
+    ap.add_argument("--init", default=None, help="start pose JSON ({'pose': {DOF: value}} in deg/mm)")
+    ap.add_argument("--iterations", type=int, default=None, help="iteration cap of the method")
+    ap.add_argument("--free-wrist", action="store_true", help="fit the wrist's 6 DOF too (default on "
+                    "captures without --init; off on the default scene, where the base is known)")
+    ap.add_argument("--save-mesh", action="store_true", help="write the fitted hand as <frame>.ply")
+    ap.add_argument("--overlay", action="store_true", help="write <frame>_overlay.png (model outline over each view)")
+    ap.add_argument("--quiet", action="store_true")
+    return ap.parse_args(argv)
+
+
+def _frames(names, spec):
+    if not spec:
+        return list(names)
+    if ":" in spec and "," not in spec:
+        a, b = spec.split(":")
+        return list(names)[int(a or 0): int(b) if b else None]
+    want = [s.strip() for s in spec.split(",") if s.strip()]
+    missing = [w for w in want if w not in names]
+    if missing:
+        raise JaxhandError(f"--frames: unknown frame(s) {missing}; the capture has {list(names)[:8]}...")
+    return want
+
+
+def main(argv=None) -> int:
+    args = _parse(argv)
+    try:
+        return _run(args)
+    except JaxhandError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+def _run(args) -> int:
+    from .. import io as jio
+    from ..config import load_config
+    from ..hand import DOF_NAMES, TIP_NAMES, default_hand, fingertips, joint_positions
+    from .api import fit_frame
+    from .common import pose_errors
+
+    cfg = load_config(args.config)
+    fs = cfg.fit
+    if args.method:
+        fs = dataclasses.replace(fs, method=args.method)
+    if args.level:
+        fs = dataclasses.replace(fs, level=args.level)
+    if args.objective:
+        fs = dataclasses.replace(fs, lm=dataclasses.replace(fs.lm, objective=args.objective))
+    if args.iterations:
+        fs = dataclasses.replace(fs, paper=dataclasses.replace(fs.paper, max_iter=args.iterations),
+                                 lm=dataclasses.replace(fs.lm, max_steps=args.iterations))
+    model = default_hand()
+    out = Path(args.out)
+
+    # ---- the data: a capture, or the built-in scene rendered in memory
+    if args.capture:
+        cap = jio.read_capture(args.capture)
+        cams = cap.cameras
+        frames = _frames(cap.frames, args.frames)
+        if cap.workspace:
+            fs = dataclasses.replace(fs, center=tuple(cap.workspace.get("center", fs.center)),
+                                     size=float(cap.workspace.get("size", fs.size)))
+
+        def load(fr):
+            t0 = time.perf_counter()
+            m = cap.masks(fr)
+            t = cap.truth_pose(fr) if cap.truth is not None else None
+            return m, t, (time.perf_counter() - t0) * 1000.0
+        known_base = args.init is not None and not args.free_wrist
+        source = f"capture {args.capture}"
+    else:
+        from ..sim import default_scene, render_silhouettes
+        model, cams, truth = default_scene(cfg.scene_rig)
+        if cfg.scene_pose != "paper-mp10":
+            from ..sim import named_pose
+            truth = named_pose(cfg.scene_pose)
+        frames = ["default"]
+
+        def load(fr):
+            t0 = time.perf_counter()
+            m = render_silhouettes(model, truth, cams)
+            return m, truth, (time.perf_counter() - t0) * 1000.0
+        known_base = not args.free_wrist
+        source = f"built-in scene (pose {cfg.scene_pose}, rig {cfg.scene_rig})"
+
+    init = None
+    if args.init:
+        import json
+        try:
+            doc = json.loads(Path(args.init).read_text())
+        except (OSError, ValueError) as e:
+            raise JaxhandError(f"--init {args.init}: cannot read pose JSON: {e}") from None
+        init = jio.pose_from_dict(doc.get("pose", doc))
+
+    fs = dataclasses.replace(fs, paper=dataclasses.replace(fs.paper, freeze_wrist=known_base),
+                             lm=dataclasses.replace(fs.lm, freeze_wrist=known_base))
+    if not args.quiet:
+        print(f"jaxhand.fit: {source}; method {fs.method}"
+              f"{' (' + fs.lm.objective + ' objective)' if fs.method == 'lm' else ''}, level {fs.level} "
+              f"({fs.size / 2 ** fs.level:g} mm voxels), {len(cams)} views, {len(frames)} frame(s)")
+
+    bar = None
+    if len(frames) > 3 and not args.quiet:
+        from tqdm import tqdm
+        bar = tqdm(total=len(frames), unit="frame")
+    rows = []
+    prev = None
+    for fr in frames:
+        masks, truth, t_sil = load(fr)
+        if init is not None:
+            start = init
+        elif not args.capture:
+            from ..sim import base_pose
+            start = base_pose()
+        else:
+            start = None
+        if start is None:
+            start = _init_capture(model, masks, cams, fs)
+        if not rows:
+            # Warm-up: the first call compiles; report steady-state times, compile apart.
+            t0 = time.perf_counter()
+            fit_frame(masks, cams, start, fs, model=model)
+            compile_s = time.perf_counter() - t0
+        res, vm = fit_frame(masks, cams, start, fs, model=model, time_silhouettes_ms=t_sil)
+        doc = _result_doc(model, res, truth, fr, fs)
+        jio.write_json_atomic(out / f"{fr}.json", doc)
+        if args.save_mesh:
+            from ..hand import export_mesh
+            export_mesh(model, np.asarray(res.pose), out / f"{fr}.ply")
+        if args.overlay:
+            from ..viz import save_overlay
+            save_overlay(out / f"{fr}_overlay.png", model, np.asarray(res.pose), masks, cams)
+        rows.append(doc)
+        if bar is not None:
+            bar.update(1)
+        elif not args.quiet:
+            _print_row(doc)
+    if bar is not None:
+        bar.close()
+        if not args.quiet:
+            for d in rows:
+                _print_row(d)
+    if not args.quiet:
+        print(f"first frame with compilation: {compile_s:.1f} s (times above are after warm-up)")
+        print(f"wrote {len(rows)} result file(s) to {out}/")
+    return 0 if all(d["ok"] for d in rows) else 1
+
+
+def _init_capture(model, masks, cams, fs):
+    from ..carve import carve
+    from ..field import build_field
+    from .init import init_from_voxels
+    from .lm import make_coverage
+
+    vm = carve(masks, cams, level=min(fs.level, 6), center=fs.center, size=fs.size)
+    field = build_field(vm)
+    return init_from_voxels(vm, model, field, fs.lm, coverage=make_coverage(masks, cams, fs.center))
+
+
+def _result_doc(model, res, truth, frame, fs) -> dict:
+    import jax.numpy as jnp
+
+    from ..hand import TIP_NAMES, fingertips, joint_positions
+    from ..io import pose_to_dict
+    from .common import pose_errors
+
+    pose = np.asarray(res.pose, np.float64)
+    tips = np.asarray(fingertips(model, jnp.asarray(pose, jnp.float32)), np.float64)
+    joints = np.asarray(joint_positions(model, jnp.asarray(pose, jnp.float32)), np.float64)
+    it = int(res.iterations)
+    doc = {
+        "frame": frame, "method": res.method, "level": fs.level,
+        "objective": fs.lm.objective if res.method == "lm" else "paper",
+        "ok": bool(res.ok), "status": res.status,
+        "pose": pose_to_dict(pose), "pose_units": {"angles": "deg", "lengths": "mm"},
+        "fingertips_mm": {n: tips[i].round(3).tolist() for i, n in enumerate(TIP_NAMES)},
+        "joints_mm": {n: joints[i].round(3).tolist() for i, n in enumerate(model.bone_names)},
+        "inside_rate": float(res.inside_rate), "iterations": it,
+        "time_ms": {k: round(float(v), 3) for k, v in res.time_ms.items()},
+        "trace": {"cost": np.asarray(res.trace_cost)[: it + 1].round(5).tolist(),
+                  "inside_rate": np.asarray(res.trace_inside)[: it + 1].round(5).tolist()},
+    }
+    if truth is not None:
+        e = pose_errors(np.asarray(res.trace_pose)[: it + 1], truth, model)
+        ef = pose_errors(pose, truth, model)
+        doc["errors"] = {"mean_deg": float(ef["mean_deg"]), "max_deg": float(ef["max_deg"]),
+                         "fingertips_mm": float(ef["tip_mm"]),
+                         "per_dof_deg": {n: float(v) for n, v in zip([d for d in __import__("jaxhand").DOF_NAMES[6:]], ef["per_dof_deg"])}}
+        doc["trace"]["mean_error_deg"] = np.asarray(e["mean_deg"]).round(4).tolist()
+    return doc
+
+
+def _print_row(d):
+    t = d["time_ms"]
+    s = (f"  {d['frame']}: {d['method']:5s} {d['status']:9s} it {d['iterations']:3d}  inside {d['inside_rate']:.3f}  "
+         f"carve {t['carve']:.1f} ms  field {t['field']:.1f} ms  fit {t['fit']:.1f} ms  total {t['total']:.1f} ms")
+    if "errors" in d:
+        e = d["errors"]
+        s += f"  | error mean {e['mean_deg']:.2f} deg, max {e['max_deg']:.2f} deg, fingertips {e['fingertips_mm']:.2f} mm"
+    print(s)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
