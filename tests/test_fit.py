@@ -1,0 +1,175 @@
+"""Fitting: the torque/gradient identity, both methods on the paper's experiment, the
+reformulation on random natural poses, bad input, and the CLI."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxhand import FitError, JaxhandError
+from jaxhand.carve import carve
+from jaxhand.field import build_field
+from jaxhand.fit import (FitSettings, LMSettings, PaperSettings, attraction_forces, fit_frame,
+                         fit_lm, fit_paper, literal_torque, make_coverage, outside_penalty,
+                         pose_errors)
+from jaxhand.fit.common import rotate_wrist
+from jaxhand.hand import DOF_INDEX, skin
+from jaxhand.sim import base_pose, named_pose, random_poses, render_silhouettes
+
+
+@pytest.fixture(scope="module")
+def scene(hand, cams4):
+    truth = named_pose("paper-mp10")
+    masks = render_silhouettes(hand, truth, cams4)
+    return truth, masks
+
+
+@pytest.fixture(scope="module")
+def field7(scene, cams4):
+    vm = carve(scene[1], cams4, level=7)
+    return vm, build_field(vm)
+
+
+def test_torque_equals_minus_gradient(hand, field7):
+    """T (literal, forces -d grad d) == -dP/dθ (autodiff) == finite differences."""
+    _, F = field7
+    rng = np.random.default_rng(0)
+    p = base_pose().copy()
+    p[6:] += rng.normal(0, 0.15, 25).astype(np.float32)
+    p[0:3] += np.array([3.0, -2.0, 4.0], np.float32)  # some vertices outside, some inside
+    p = jnp.asarray(p)
+    v = skin(hand, p)
+    f = attraction_forces(F, v, "gradient")
+    T = np.asarray(literal_torque(hand, p, f), np.float64)
+    g = np.asarray(jax.grad(lambda q: outside_penalty(hand, F, q))(p), np.float64)
+    assert np.abs(T).max() > 1.0  # the test means something: forces are not all zero
+    np.testing.assert_allclose(T[6:], -g[6:], rtol=2e-3, atol=2e-3 * np.abs(g[6:]).max())
+    np.testing.assert_allclose(T[0:3], -g[0:3], rtol=2e-3, atol=1e-2)
+    # wrist rotation: the net torque is minus the gradient w.r.t. a world-frame increment
+    gw = np.asarray(jax.grad(lambda w: outside_penalty(hand, F, rotate_wrist(p, w)))(jnp.zeros(3)))
+    np.testing.assert_allclose(T[3:6], -gw, rtol=2e-3, atol=2e-3 * np.abs(gw).max())
+    # finite differences on a few finger DOFs (float32: central differences, 1e-3 rad)
+    for name in ("index_mp_flex", "thumb_cm_abd", "little_pip_flex"):
+        d = DOF_INDEX[name]
+        e = jnp.zeros(31).at[d].set(1e-3)
+        fd = (float(outside_penalty(hand, F, p + e)) - float(outside_penalty(hand, F, p - e))) / 2e-3
+        assert abs(fd + T[d]) <= 0.05 * abs(T[d]) + 1.0, (name, fd, T[d])
+
+
+def test_literal_torque_rigid_vertex_formula(hand):
+    """For a rigidly attached vertex the torque is ((p - o) x f) . axis exactly."""
+    from jaxhand.hand import dof_frames
+    p = jnp.asarray(base_pose())
+    w = np.asarray(hand.weights)
+    v_id = int(np.nonzero(w[:, hand.bone_names.index("index_dist")] == 1.0)[0][0])
+    f = jnp.zeros((hand.n_verts, 3)).at[v_id].set(jnp.array([1.0, 2.0, -0.5]))
+    T = np.asarray(literal_torque(hand, p, f))
+    o, a = (np.asarray(x) for x in dof_frames(hand, p))
+    pv = np.asarray(skin(hand, p))[v_id]
+    for name in ("index_mp_flex", "index_pip_flex", "index_dip_flex", "index_mp_abd"):
+        d = DOF_INDEX[name]
+        np.testing.assert_allclose(T[d], np.cross(pv - o[d], [1.0, 2.0, -0.5]) @ a[d], rtol=1e-4, atol=1e-3)
+    assert T[DOF_INDEX["middle_mp_flex"]] == 0.0  # not downstream
+
+
+@pytest.mark.parametrize("method", ["paper", "lm"])
+def test_paper_mp10_recovered_level8(hand, cams4, scene, method):
+    truth, masks = scene
+    fs = FitSettings(method=method, level=8)
+    res, _ = fit_frame(masks, cams4, base_pose(), fs, model=hand)
+    assert res.ok
+    err = abs(np.degrees(float(res.pose[DOF_INDEX["index_mp_flex"]] - truth[DOF_INDEX["index_mp_flex"]])))
+    assert err < 2.0, err
+    # the trace starts at the flat hand and is as long as the cap
+    assert np.asarray(res.trace_pose).shape[1] == 31
+    assert float(res.trace_inside[-1]) >= float(res.trace_inside[0]) - 1e-6
+
+
+def test_lm_random_poses_level8(hand, cams4):
+    P = random_poses(3, seed=7, spread=0.5)
+    errs, tips = [], []
+    for truth in P:
+        masks = render_silhouettes(hand, truth, cams4)
+        res, _ = fit_frame(masks, cams4, base_pose(), FitSettings(method="lm", level=8), model=hand)
+        e = pose_errors(np.asarray(res.pose), truth, hand)
+        errs.append(e["per_dof_deg"])
+        tips.append(float(e["tip_mm"]))
+    errs = np.concatenate(errs)
+    assert errs.mean() <= 3.0, errs.mean()
+    assert np.percentile(errs, 95) <= 8.0
+    assert np.mean(tips) <= 5.0
+
+
+def test_objectives_both_run(hand, field7, scene, cams4):
+    vm, F = field7
+    for obj in ("paper", "full"):
+        s = LMSettings(objective=obj, max_steps=3)
+        cov = make_coverage(scene[1], cams4) if obj == "full" else None
+        r = fit_lm(hand, F, base_pose(), s, coverage=cov)
+        assert r.ok and r.method == "lm"
+        assert np.asarray(r.trace_cost).shape == (4,)
+    with pytest.raises(FitError, match="coverage"):
+        fit_lm(hand, F, base_pose(), LMSettings(objective="full"))
+
+
+def test_paper_fit_compiles_once(hand, field7):
+    from jaxhand.fit import paper as paper_mod
+    _, F = field7
+    s = PaperSettings(max_iter=3)
+    fit_paper(hand, F, base_pose(), s)
+    n = paper_mod._paper_core._cache_size()
+    fit_paper(hand, F, base_pose() + 0.01, s)
+    assert paper_mod._paper_core._cache_size() == n
+
+
+def test_bad_inputs(hand, cams4, scene, field7):
+    _, F = field7
+    with pytest.raises(FitError, match="shape"):
+        fit_paper(hand, F, np.zeros(30))
+    p = base_pose().copy(); p[10] = np.nan
+    with pytest.raises(FitError, match="NaN"):
+        fit_lm(hand, F, p, LMSettings(objective="paper"))
+    # empty masks: a clear jaxhand error, not a crash inside JAX
+    with pytest.raises(JaxhandError):
+        fit_frame(np.zeros_like(scene[1]), cams4, base_pose(), FitSettings(level=6), model=hand)
+    # an inconsistent capture (one view from another pose): flagged or clear error, no NaN
+    other = render_silhouettes(hand, named_pose("fist"), cams4)
+    masks = scene[1].copy(); masks[1] = other[1]
+    try:
+        res, _ = fit_frame(masks, cams4, base_pose(), FitSettings(level=6), model=hand)
+    except JaxhandError:
+        return
+    assert np.all(np.isfinite(np.asarray(res.pose)))
+    assert float(res.inside_rate) < 0.999 or not res.ok
+
+
+def test_cli_default_scene_writes_results(tmp_path):
+    from jaxhand.fit.__main__ import main
+    out = tmp_path / "fit"
+    rc = main(["--method", "paper", "--level", "6", "--iterations", "5", "--out", str(out), "--quiet"])
+    assert rc == 0
+    doc = json.loads((out / "default.json").read_text())
+    for key in ("pose", "pose_units", "fingertips_mm", "joints_mm", "inside_rate", "iterations",
+                "time_ms", "trace", "errors"):
+        assert key in doc
+    assert set(doc["fingertips_mm"]) == {"thumb", "index", "middle", "ring", "little"}
+    assert len(doc["pose"]) == 31
+    assert not list(out.glob("*.tmp")) and not list(out.glob(".*"))
+
+
+def test_cli_capture_and_errors(tmp_path, capsys):
+    from jaxhand.fit.__main__ import main
+    from jaxhand.sim import simulate_capture
+    cap = simulate_capture(tmp_path / "cap", pose="paper-mp10", rig_name="4view")
+    out = tmp_path / "fit"
+    init = tmp_path / "init.json"
+    from jaxhand.io import pose_to_dict
+    init.write_text(json.dumps({"pose": pose_to_dict(base_pose())}))
+    rc = main(["--capture", str(cap), "--init", str(init), "--method", "lm", "--objective", "paper",
+               "--level", "6", "--iterations", "5", "--out", str(out), "--quiet", "--save-mesh"])
+    assert rc == 0
+    assert (out / "000000.json").exists() and (out / "000000.ply").exists()
+    assert main(["--capture", str(tmp_path / "nope"), "--out", str(out)]) == 2
+    assert "error" in capsys.readouterr().err
