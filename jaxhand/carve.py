@@ -50,7 +50,8 @@ import math
 import sys
 import threading
 import time
-from typing import Sequence
+from collections import OrderedDict
+from typing import NamedTuple, Sequence
 
 import equinox as eqx
 import jax
@@ -102,10 +103,16 @@ class VoxelModel(eqx.Module):
     children of each GRAY octant of level ``l - 1``), in fixed-capacity arrays:
 
     * ``parents[l - 1]``: ``(capacity[l - 1],)`` int32 packed codes (``x | y << 10 | z << 20``,
-      integer octant coordinates at level ``l - 1``) of the GRAY parents, padded with 0;
-    * ``colours[l - 1]``: ``(capacity[l - 1], 8)`` int8 colour of each child
-      (:data:`WHITE`, :data:`GRAY`, :data:`BLACK`; :data:`UNUSED` in padding rows). Child
-      ``c`` of parent ``p`` has coordinates ``2 p + ((c >> 2) & 1, (c >> 1) & 1, c & 1)``.
+      integer octant coordinates at level ``l - 1``) of the GRAY parents, in Morton order,
+      padded with 0;
+    * ``colours[l - 1]``: ``(8, capacity[l - 1])`` int8, ``[c, p]`` the colour of child ``c``
+      of parent ``p`` (:data:`WHITE`, :data:`GRAY`, :data:`BLACK`; :data:`UNUSED` for padding
+      and for parents that are not GRAY). Child ``c`` of parent ``p`` has coordinates
+      ``2 p + ((c >> 2) & 1, (c >> 1) & 1, c & 1)``.
+
+    The first levels (up to :data:`HEAD_LEVELS`) are carved in one batch: their parent
+    lists hold every octant of the level above (capacity ``8**l``), with the children of
+    non-GRAY ones marked UNUSED; the tree is the same as level by level.
 
     ``counts``: ``(level + 1, 3)`` int32, the number of BLACK, GRAY, WHITE octants per level
     (row 0 is the root, always GRAY); these are true counts even when a level overflowed.
@@ -194,8 +201,8 @@ class VoxelModel(eqx.Module):
         if not 1 <= level <= self.level:
             raise CarveError(f"octants(level={level}): level must be in 1..{self.level}")
         par = _unpack_np(np.asarray(self.parents[level - 1]))
-        col = np.asarray(self.colours[level - 1])
-        coords = (2 * par[:, None, :] + _CHILD_BITS[None]).reshape(-1, 3)
+        col = np.asarray(self.colours[level - 1])  # (8, P)
+        coords = (2 * par[None, :, :] + _CHILD_BITS[:, None, :]).reshape(-1, 3)
         col = col.reshape(-1)
         keep = col != UNUSED
         return coords[keep], col[keep]
@@ -306,21 +313,22 @@ def _pack(xyz):
 # --------------------------------------------------------------------------- capacity
 
 
-def default_capacity(level: int, *, size: float = 512.0, area_mm2: float = 1.6e5) -> tuple[int, ...]:
+def default_capacity(level: int, *, size: float = 512.0, area_mm2: float = 2.0e5) -> tuple[int, ...]:
     """Default GRAY capacity per level ``0..level-1`` (level ``level`` keeps no GRAY list).
 
     A GRAY octant straddles the visual hull's surface, so their number grows like the hull's
-    area over the octant's face: ``capacity[l] = min(8**l, ceil(4 * area_mm2 / edge_l**2))``,
-    rounded up to a multiple of 64, with ``area_mm2`` a generous bound on a hand's visual-hull
-    area (an open hand's hull measures about 6e4 mm^2; a fist less). The last level's work
-    is ``8 * capacity[level - 1]`` octants, so this is also what the carve costs.
+    area over an octant's face: ``capacity[l] = min(8**l, ceil(area_mm2 / edge_l**2))``
+    rounded up to a multiple of 64. The default ``area_mm2`` is about twice what the
+    simulated hand needs in its worst tested poses (6469 GRAY at level 7 of the 512 mm
+    cube, capacity 12544; 1315 at level 6, capacity 3136). The last level's work is
+    ``8 * capacity[level - 1]`` octants, so this is also what the carve costs.
     """
     if not 1 <= int(level) <= MAX_LEVEL:
         raise CarveError(f"level must be in 1..{MAX_LEVEL}, got {level}")
     caps = [1]
     for lv in range(1, int(level)):
         edge = size / 2 ** lv
-        c = min(8 ** lv, int(math.ceil(4.0 * area_mm2 / edge ** 2)))
+        c = int(math.ceil(area_mm2 / edge ** 2))
         caps.append(min(8 ** lv, -(-c // 64) * 64))
     return tuple(caps)
 
@@ -361,7 +369,11 @@ def _binary_u8(masks: np.ndarray) -> np.ndarray:
     if masks.dtype == np.bool_:
         return masks.view(np.uint8)
     if masks.dtype == np.uint8:
-        return np.minimum(masks, 1)  # {0, 255} captures and arbitrary non-zero labels -> {0, 1}
+        import cv2
+
+        # {0, 255} captures and arbitrary non-zero labels -> {0, 1} (SIMD, ~10 us a view)
+        flat = masks.reshape(-1, masks.shape[-1])
+        return cv2.threshold(flat, 0, 1, cv2.THRESH_BINARY)[1].reshape(masks.shape)
     return (masks != 0).view(np.uint8)
 
 
@@ -400,14 +412,43 @@ def _reused_sat(masks):
 # --------------------------------------------------------------------------- the octant test
 
 
-def _cam_arrays(cams):
-    return (jnp.stack([c.K for c in cams]), jnp.stack([c.dist for c in cams]),
-            jnp.stack([c.R for c in cams]), jnp.stack([c.t for c in cams]))
+class _Rig(NamedTuple):
+    cams: tuple  # the Camera objects themselves: keeps their ids unique while cached
+    jax: tuple  # (K, dist, R, t) stacked float32 JAX arrays, leading view axis
+    np: tuple  # the same as float64 NumPy arrays
+
+    @property
+    def distorted(self) -> bool:
+        return bool(np.any(self.np[1]))
+
+
+_RIGS: "OrderedDict[tuple, _Rig]" = OrderedDict()
+_RIGS_LOCK = threading.Lock()
+
+
+def _rig(cams) -> _Rig:
+    """Stacked camera arrays, cached per list of Camera objects (they are immutable):
+    stacking 4 cameras' arrays costs more than a level 7 carve's arithmetic."""
+    key = tuple(id(c) for c in cams)
+    with _RIGS_LOCK:
+        hit = _RIGS.get(key)
+        if hit is not None:
+            _RIGS.move_to_end(key)
+            return hit
+    npa = tuple(np.stack([np.asarray(getattr(c, f), np.float64) for c in cams]) for f in ("K", "dist", "R", "t"))
+    rig_ = _Rig(tuple(cams), tuple(jnp.asarray(a, jnp.float32) for a in npa), npa)
+    with _RIGS_LOCK:
+        _RIGS[key] = rig_
+        while len(_RIGS) > 16:
+            _RIGS.popitem(last=False)
+    return rig_
 
 
 def _distort_to_pixels(xc, yc, z, K, dist, e):
     zs = jnp.where(z > _NEAR, z, _NEAR)
     x, y = xc / zs, yc / zs
+    if dist is None:  # no camera of the rig is distorted (a static choice)
+        return K[:, 0, 0][e] * x + K[:, 0, 1][e] * y + K[:, 0, 2][e], K[:, 1, 1][e] * y + K[:, 1, 2][e]
     k1, k2, p1, p2, k3 = (dist[:, i][e] for i in range(5))
     r2 = x * x + y * y
     radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
@@ -416,18 +457,6 @@ def _distort_to_pixels(xc, yc, z, K, dist, e):
     u = K[:, 0, 0][e] * xd + K[:, 0, 1][e] * yd + K[:, 0, 2][e]
     v = K[:, 1, 1][e] * yd + K[:, 1, 2][e]
     return u, v
-
-
-def _project(X, K, dist, R, t):
-    """World points ``X (..., 3)`` -> per view ``(u, v, z)`` each ``(N, ...)``, written out
-    component by component so that XLA fuses it into one loop."""
-    e = (slice(None),) + (None,) * (X.ndim - 1)
-    x0, x1, x2 = X[..., 0][None], X[..., 1][None], X[..., 2][None]
-    xc = R[:, 0, 0][e] * x0 + R[:, 0, 1][e] * x1 + R[:, 0, 2][e] * x2 + t[:, 0][e]
-    yc = R[:, 1, 0][e] * x0 + R[:, 1, 1][e] * x1 + R[:, 1, 2][e] * x2 + t[:, 1][e]
-    z = R[:, 2, 0][e] * x0 + R[:, 2, 1][e] * x1 + R[:, 2, 2][e] * x2 + t[:, 2][e]
-    u, v = _distort_to_pixels(xc, yc, z, K, dist, e)
-    return u, v, z
 
 
 def _materialise(pred, f, *args):
@@ -441,11 +470,9 @@ def _materialise(pred, f, *args):
 
 def _rect_indices(umin, umax, vmin, vmax, front, pad, H, W):
     """Integer rectangles of octants from their projected corner bounds, each ``(N, ...)``;
-    ``pad`` ``(N,)`` px. Returns ``(row0, row1, x0, x1, inside)``: flat offsets of the first
-    and one-past-last rows in the stacked summed-area tables, the column range, and whether
-    the widened rectangle lies wholly inside the image (and in front of the camera)."""
-    e = (slice(None),) + (None,) * (umin.ndim - 1)
-    pad = pad[e]
+    ``pad`` broadcastable to them (px). Returns the flat indices of the 4 summed-area
+    corners (``y0x0, y0x1, y1x0, y1x1``) in the stacked tables, the rectangle's area in the
+    image, and whether the widened rectangle lies wholly inside the image (and in front)."""
     lo = -2.0
     # Pixel j covers [j - 0.5, j + 0.5): the widened interval [a, b] meets j in
     # floor(a + 0.5) .. floor(b + 0.5).
@@ -454,25 +481,28 @@ def _rect_indices(umin, umax, vmin, vmax, front, pad, H, W):
     y0 = jnp.floor(jnp.clip(vmin - pad + 0.5, lo, H + 2.0)).astype(jnp.int32)
     y1 = jnp.floor(jnp.clip(vmax + pad + 0.5, lo, H + 2.0)).astype(jnp.int32) + 1
     inside = front & (x0 >= 0) & (y0 >= 0) & (x1 <= W) & (y1 <= H)
+    # Behind the camera: the whole image (never WHITE by this view, never BLACK).
     x0 = jnp.where(front, jnp.clip(x0, 0, W), 0)
     x1 = jnp.where(front, jnp.clip(x1, 0, W), W)
     y0 = jnp.where(front, jnp.clip(y0, 0, H), 0)
     y1 = jnp.where(front, jnp.clip(y1, 0, H), H)
-    n = umin.shape[0]
-    base = (jnp.arange(n, dtype=jnp.int32) * ((H + 1) * (W + 1)))[e]
-    return base + y0 * (W + 1), base + y1 * (W + 1), x0, x1, inside
+    e = (slice(None),) + (None,) * (umin.ndim - 1)
+    base = (jnp.arange(umin.shape[0], dtype=jnp.int32) * ((H + 1) * (W + 1)))[e]
+    r0 = base + y0 * (W + 1)
+    r1 = base + y1 * (W + 1)
+    return r0 + x0, r0 + x1, r1 + x0, r1 + x1, (x1 - x0) * (y1 - y0), inside
 
 
-def _rect_colour(rects, sat_flat, W):
+def _rect_colour(rects, sat_flat):
     """Colour (``(...)`` int8) and per-view hand-pixel sums (``(N, ...)``) from
     :func:`_rect_indices`: 4 summed-area look-ups per view."""
-    r0, r1, x0, x1, inside = rects
+    i00, i01, i10, i11, area, inside = rects
     g = lambda i: sat_flat.at[i].get(mode="promise_in_bounds")
-    s = g(r1 + x1) - g(r0 + x1) - g(r1 + x0) + g(r0 + x0)
-    area = (x1 - x0) * ((r1 - r0) // (W + 1))
+    s = g(i11) - g(i01) - g(i10) + g(i00)
     # Unrolled over views: a reduction over the (major) view axis compiles to a slow loop.
-    white = functools.reduce(jnp.logical_or, [s[i] == 0 for i in range(s.shape[0])])
-    black = functools.reduce(jnp.logical_and, [inside[i] & (s[i] == area[i]) for i in range(s.shape[0])])
+    n = s.shape[0]
+    white = functools.reduce(jnp.logical_or, [s[i] == 0 for i in range(n)])
+    black = functools.reduce(jnp.logical_and, [inside[i] & (s[i] == area[i]) for i in range(n)])
     colour = jnp.where(white, WHITE, jnp.where(black, BLACK, GRAY)).astype(jnp.int8)
     return colour, s
 
@@ -485,16 +515,16 @@ def _window(a, op):
     return a.reshape(a.shape[0], 8, a.shape[-1])
 
 
-def _classify_children(parent_xyz, level, origin, size, cams, pad, sat_flat, H, W):
-    """Colour ``(8, P)`` of the 8 children (at ``level``) of parents ``(P, 3)`` int32 (at
-    ``level - 1``): the 3x3x3 corners of the children are projected once and each child's
-    rectangle is the min/max over its 8. Arrays keep the octant axis minor (contiguous), so
-    every step is a vectorised loop over octants."""
+def _classify_children(parent_xyz, h, origin, cams, pad, sat_flat, H, W, pred):
+    """Colour ``(8, P)`` int8 of the 8 children of octants ``parent_xyz (P, 3)`` int32;
+    ``h``: the children's edge (mm; a scalar or ``(P,)``), ``pad`` ``(N, 1)`` or ``(N, P)``
+    px. The 3x3x3 corners of the children are projected once and each child's rectangle is
+    the min/max over its 8. Arrays keep the octant axis minor (contiguous), so every step
+    is a vectorised loop over octants."""
     K, dist, R, t = cams
-    h = size / (2 ** level)
     k3 = jnp.arange(3, dtype=jnp.int32)[:, None]
     # Corner world coordinates along each axis, (3, P): the same expression for every level
-    # and carver, so that shared corners round identically.
+    # and carver, so that shared corners round identically and children nest in parents.
     gx, gy, gz = (origin[i] + (2 * parent_xyz[:, i][None] + k3).astype(jnp.float32) * h for i in range(3))
     e = (slice(None), None, None)
 
@@ -504,121 +534,196 @@ def _classify_children(parent_xyz, level, origin, size, cams, pad, sat_flat, H, 
         az = R[:, row, 2][e] * gz[None]
         return (ax[:, :, None, None] + ay[:, None, :, None]) + (az[:, None, None, :] + t[:, row][:, None, None, None, None])
 
-    xc, yc, z = cam_axis(0), cam_axis(1), cam_axis(2)
-    u, v = _distort_to_pixels(xc, yc, z, K, dist, (slice(None), None, None, None, None))
     # Depth is linear: its minimum over a child box sits at the corner picked by signs.
     bits = jnp.asarray(_CHILD_BITS.T)[:, :, None]  # (3, 8, 1)
-    cmin = [gx[0][None] + bits[0] * h, gy[0][None] + bits[1] * h, gz[0][None] + bits[2] * h]  # (8, P)
     r2 = R[:, 2, :]
-    zmin = (r2[:, 0, None, None] * cmin[0][None] + r2[:, 1, None, None] * cmin[1][None]
-            + r2[:, 2, None, None] * cmin[2][None] + t[:, 2, None, None]
-            + h * jnp.sum(jnp.minimum(r2, 0.0), axis=1)[:, None, None])
-    rects = _materialise(size > 0, lambda u, v, zmin, pad: _rect_indices(
-        _window(u, jnp.minimum), _window(u, jnp.maximum), _window(v, jnp.minimum),
-        _window(v, jnp.maximum), zmin > _NEAR, pad, H, W), u, v, zmin, pad)
-    return _rect_colour(rects, sat_flat, W)[0]
+    zmin = (r2[:, 0, None, None] * (gx[0][None] + bits[0] * h)[None]
+            + r2[:, 1, None, None] * (gy[0][None] + bits[1] * h)[None]
+            + r2[:, 2, None, None] * (gz[0][None] + bits[2] * h)[None] + t[:, 2, None, None]
+            + jnp.sum(jnp.minimum(r2, 0.0), axis=1)[:, None, None] * h)  # (N, 8, P)
+
+    def rects(zmin, pad):
+        xc, yc, z = cam_axis(0), cam_axis(1), cam_axis(2)
+        u, v = _distort_to_pixels(xc, yc, z, K, dist, (slice(None), None, None, None, None))
+        return _rect_indices(_window(u, jnp.minimum), _window(u, jnp.maximum), _window(v, jnp.minimum),
+                             _window(v, jnp.maximum), zmin > _NEAR, pad[:, None, :], H, W)
+
+    return _rect_colour(_materialise(pred, rects, zmin, pad), sat_flat)[0]
 
 
-def _distortion_pads(cams, origin, size, base_pad, level, H, W):
-    """Pads ``(level + 1, N)`` px: ``base_pad`` plus, summed over this and every finer level,
-    the distortion bulge bound ``M d**2 / 2`` (0 without distortion)."""
-    K, dist, R, t = cams
+CHUNK = 512  # parents per step of a large level
+
+
+def _classify_level(parents, n_par, h, origin, cams, pad, sat_flat, H, W, pred, chunk=None):
+    """Colours ``(8, cap)`` of the children of the first ``n_par`` of the packed ``parents
+    (cap,)``; the rest are UNUSED. A level larger than ``chunk`` is classified in a loop
+    over chunks that stops after the last valid parent, so the work follows the real
+    number of GRAY octants rather than the capacity (and a step's corner grids stay in
+    the cache)."""
+    chunk = CHUNK if chunk is None else chunk
+    cap = parents.shape[0]
+    valid = (jnp.arange(cap) < n_par)[None, :]
+    if cap <= chunk:
+        col = _classify_children(_unpack(parents), h, origin, cams, pad, sat_flat, H, W, pred)
+        return jnp.where(valid, col, jnp.int8(UNUSED))
+    n = -(-cap // chunk)
+    padded = jnp.pad(parents, (0, n * chunk - cap))
+
+    def body(i, out):
+        p = jax.lax.dynamic_slice(padded, (i * chunk,), (chunk,))
+        col = _classify_children(_unpack(p), h, origin, cams, pad, sat_flat, H, W, pred)
+        return jax.lax.dynamic_update_slice(out, col, (0, i * chunk))
+
+    out = jnp.full((8, n * chunk), UNUSED, jnp.int8)
+    out = jax.lax.fori_loop(0, (n_par + chunk - 1) // chunk, body, out)
+    return jnp.where(valid, out[:, :cap], jnp.int8(UNUSED))
+
+
+def _pix_np(x, y, K, d):
+    r2 = x * x + y * y
+    radial = 1 + r2 * (d[0] + r2 * (d[1] + r2 * d[4]))
+    xd = x * radial + 2 * d[2] * x * y + d[3] * (r2 + 2 * x * x)
+    yd = y * radial + d[2] * (r2 + 2 * y * y) + 2 * d[3] * x * y
+    return K[0, 0] * xd + K[0, 1] * yd + K[0, 2], K[1, 1] * yd + K[1, 2]
+
+
+def _pads(rig_np, origin, size, base_pad, level, H, W) -> np.ndarray:
+    """Pads ``(level + 1, N)`` px: ``base_pad`` plus, summed over this and every finer
+    level, the distortion bulge bound ``M d**2 / 2`` (0 without distortion); summing makes
+    a child's rectangle nest in its parent's, so the octree equals the dense carve."""
+    K, dist, R, t = rig_np
     n = K.shape[0]
-    # M: largest |second derivative| of the normalised -> pixel map over the image (sampled
-    # on a grid 20% larger than the undistorted image, with a 1.5x safety factor).
-    fx, fy, cx, cy, s = K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2], K[:, 0, 1]
-    gu = jnp.linspace(-0.2 * W, 1.2 * W, 9)
-    gv = jnp.linspace(-0.2 * H, 1.2 * H, 9)
-    uu, vv = jnp.meshgrid(gu, gv)
-    yn = (vv[None] - cy[:, None, None]) / fy[:, None, None]
-    xn = (uu[None] - cx[:, None, None] - s[:, None, None] * yn) / fx[:, None, None]
+    corners = origin + size * _CHILD_BITS.astype(np.float64)
+    out = np.zeros((level + 1, n))
+    for v in range(n):
+        if not np.any(dist[v]):
+            continue
+        # M: largest second derivative of the normalised -> pixel map, by central
+        # differences on a grid 20% larger than the undistorted image, times 1.5.
+        uu, vv = np.meshgrid(np.linspace(-0.2 * W, 1.2 * W, 17), np.linspace(-0.2 * H, 1.2 * H, 13))
+        yn = (vv - K[v, 1, 2]) / K[v, 1, 1]
+        xn = (uu - K[v, 0, 2] - K[v, 0, 1] * yn) / K[v, 0, 0]
+        eps = 1e-3 * max(np.abs(xn).max(), np.abs(yn).max())
+        f = lambda dx, dy: np.stack(_pix_np(xn + dx, yn + dy, K[v], dist[v]))
+        fxx = (f(eps, 0) - 2 * f(0, 0) + f(-eps, 0)) / eps ** 2
+        fyy = (f(0, eps) - 2 * f(0, 0) + f(0, -eps)) / eps ** 2
+        fxy = (f(eps, eps) - f(eps, -eps) - f(-eps, eps) + f(-eps, -eps)) / (4 * eps ** 2)
+        M = 1.5 * np.sqrt(fxx ** 2 + fyy ** 2 + 2 * fxy ** 2).max()
+        rho = np.sqrt(xn ** 2 + yn ** 2).max()
+        zmin = (corners @ R[v, 2] + t[v, 2]).min()
+        for lv in range(level + 1):
+            h = size / 2 ** lv
+            d = math.sqrt(6.0) * (1.0 + rho) * h / max(zmin, h)
+            out[lv, v] = 0.5 * M * d * d
+    return (base_pad + np.cumsum(out[::-1], axis=0)[::-1]).astype(np.float32)
 
-    def pix(q, k, d):
-        x, y = q[0], q[1]
-        k1, k2, p1, p2, k3 = d
-        r2 = x * x + y * y
-        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
-        yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
-        return jnp.stack([k[0, 0] * xd + k[0, 1] * yd, k[1, 1] * yd])
 
-    hess = jax.vmap(lambda k, d, q: jax.vmap(lambda qq: jax.hessian(pix)(qq, k, d))(q))(
-        K, dist, jnp.stack([xn, yn], -1).reshape(n, -1, 2))  # (N, 81, 2, 2, 2)
-    M = 1.5 * jnp.max(jnp.sqrt(jnp.sum(hess ** 2, axis=(-2, -1))), axis=(1, 2))  # (N,)
-    rho = jnp.max(jnp.sqrt(xn ** 2 + yn ** 2), axis=(1, 2))
-    corners = origin + size * jnp.asarray(_CHILD_BITS, jnp.float32)
-    zc = corners @ R[:, 2, :].T + t[:, 2]  # (8, N) depths of the workspace corners
-    zmin = jnp.min(zc, axis=0)
-    bulge = []
-    for lv in range(level + 1):
-        h = size / 2 ** lv
-        d = math.sqrt(6.0) * (1.0 + rho) * h / jnp.maximum(zmin, h)
-        bulge.append(jnp.where(M > 0, 0.5 * M * d * d, 0.0))
-    bulge = jnp.stack(bulge)  # (level + 1, N)
-    acc = jnp.cumsum(bulge[::-1], axis=0)[::-1]
-    return base_pad + acc
+def _root_diag(rig_np, origin, size, pad, sat, H, W) -> np.ndarray:
+    """Per view ``(N, 4)`` int: hand pixels; hand pixels outside the workspace's projected
+    rectangle; pixels of that rectangle inside the image; workspace wholly in front."""
+    K, dist, R, t = rig_np
+    X = origin + size * _CHILD_BITS.astype(np.float64)
+    out = np.zeros((K.shape[0], 4), np.int64)
+    for v in range(K.shape[0]):
+        xc = X @ R[v].T + t[v]
+        z = xc[:, 2]
+        total = int(sat[v, -1, -1])
+        if z.min() <= _NEAR:
+            out[v] = (total, 0, H * W, 0)
+            continue
+        u, vv = _pix_np(xc[:, 0] / z, xc[:, 1] / z, K[v], dist[v])
+        x0 = int(np.clip(np.floor(u.min() - pad[v] + 0.5), 0, W))
+        x1 = int(np.clip(np.floor(u.max() + pad[v] + 0.5) + 1, 0, W))
+        y0 = int(np.clip(np.floor(vv.min() - pad[v] + 0.5), 0, H))
+        y1 = int(np.clip(np.floor(vv.max() + pad[v] + 0.5) + 1, 0, H))
+        S = sat[v]
+        inside = int(S[y1, x1] - S[y0, x1] - S[y1, x0] + S[y0, x0])
+        out[v] = (total, total - inside, (x1 - x0) * (y1 - y0), 1)
+    return out
 
 
 # --------------------------------------------------------------------------- the jitted core
 
 
-def _root_diag(cams, origin, size, pad, sat_flat, H, W):
-    """Per view: (hand pixels, hand pixels outside the workspace's projected rectangle,
-    pixels of that rectangle inside the image, workspace wholly in front of the camera)."""
-    K, dist, R, t = cams
-    X = origin + size * jnp.asarray(_CHILD_BITS, jnp.float32)  # (8, 3)
-    u, v, z = _project(X, K, dist, R, t)
-    m = lambda a, f: f(a, axis=-1)
-    front = jnp.min(z, axis=-1) > _NEAR
-    rects = _rect_indices(m(u, jnp.min), m(u, jnp.max), m(v, jnp.min), m(v, jnp.max), front, pad, H, W)
-    _, s = _rect_colour(rects, sat_flat, W)
-    n = K.shape[0]
-    total = sat_flat.reshape(n, -1)[:, -1]
-    r0, r1, x0, x1, _ = rects
-    seen = jnp.where(front, (x1 - x0) * ((r1 - r0) // (W + 1)), H * W).astype(jnp.int32)
-    return jnp.stack([total, jnp.where(front, total - s, 0), seen, front.astype(jnp.int32)], -1)
+@functools.lru_cache(maxsize=None)
+def _head_layout(s):
+    """All octants of levels ``0..s-1`` in Morton order (each level's list is its parents'
+    children in order): ``(coords (P, 3) int32, level (P,) int32, offsets)``."""
+    coords = [np.zeros((1, 3), np.int32)]
+    for _ in range(1, s):
+        coords.append((2 * coords[-1][:, None, :] + _CHILD_BITS[None]).reshape(-1, 3))
+    lv = np.concatenate([np.full(len(c), i, np.int32) for i, c in enumerate(coords)])
+    offs = np.cumsum([0] + [len(c) for c in coords])
+    return np.concatenate(coords), lv, tuple(int(o) for o in offs)
 
 
-def _carve_core(sat, K, dist, R, t, origin, size, base_pad, *, level, capacity, H, W):
+def _counts(colour):
+    # One fused pass: rows WHITE, GRAY, BLACK -> returned as (BLACK, GRAY, WHITE).
+    c = jnp.sum((colour[None] == jnp.arange(3, dtype=jnp.int8)[:, None, None]).astype(jnp.int32), axis=(1, 2))
+    return c[::-1]
+
+
+def _compact(gray, xyz, cap):
+    """Stable compaction of the GRAY children ``gray (8, P)`` of parents ``xyz (P, 3)`` into
+    ``cap`` packed codes (Morton order kept). Returns ``(codes (cap,), count)``; count is
+    the true number even when it exceeds ``cap`` (the rest are dropped and reported)."""
+    g = gray.astype(jnp.int32)
+    per = jnp.sum(g, axis=0)
+    start = jnp.cumsum(per) - per
+    rank = jnp.asarray(np.tril(np.ones((8, 8), np.int32), -1)) @ g  # exclusive, over children
+    pos = jnp.where(gray, start[None, :] + rank, cap)
+    child = _pack(2 * xyz[None, :, :] + jnp.asarray(_CHILD_BITS)[:, None, :])
+    codes = jnp.zeros((cap,), jnp.int32).at[pos.reshape(-1)].set(child.reshape(-1), mode="drop")
+    return codes, jnp.sum(per)
+
+
+def _carve_core(sat, K, dist, R, t, origin, size, pads, *, level, capacity, H, W, head, distorted):
     _TRACES["carve"] += 1
-    cams = (K, dist, R, t)
+    cams = (K, dist if distorted else None, R, t)
     sat_flat = sat.reshape(-1)
-    pads = _distortion_pads(cams, origin, size, base_pad, level, H, W)
-    parents = jnp.zeros((1,), jnp.int32)  # the root, code 0
-    n_par = jnp.int32(1)
+    pred = size > 0
     out_par, out_col, counts = [], [], [jnp.array([0, 1, 0], jnp.int32)]
-    bits = jnp.asarray(_CHILD_BITS)
-    for lv in range(1, level + 1):
-        cap_in = capacity[lv - 1]
-        xyz = _unpack(parents)
-        colour = _classify_children(xyz, lv, origin, size, cams, pads[lv], sat_flat, H, W)  # (8, P)
-        valid = jnp.arange(cap_in) < n_par
-        colour = jnp.where(valid[None, :], colour, jnp.int8(UNUSED))
+
+    # The head: every octant of levels 0..s-1 is split in one batch (tiny levels cost
+    # their fixed per-operation overhead, not arithmetic). Because a child's rectangle
+    # lies in its parent's, an octant below a WHITE (BLACK) one is WHITE (BLACK) too, so
+    # keeping the children of GRAY octants only gives exactly the level-by-level octree.
+    s = min(head, level)
+    hxyz, hlv, offs = _head_layout(s)
+    h = size / (2.0 ** (jnp.asarray(hlv) + 1).astype(jnp.float32))
+    col = _classify_children(jnp.asarray(hxyz), h, origin, cams, pads[jnp.asarray(hlv) + 1].T, sat_flat, H, W, pred)
+    parent_gray = jnp.ones((1,), bool)
+    for lv in range(1, s + 1):
+        c = jnp.where(parent_gray[None, :], col[:, offs[lv - 1]:offs[lv]], jnp.int8(UNUSED))  # (8, 8**(lv-1))
+        out_par.append(jnp.asarray(_pack(hxyz[offs[lv - 1]:offs[lv]])))
+        out_col.append(c)
+        counts.append(_counts(c))
+        parent_gray = (c == GRAY).T.reshape(-1)  # level-lv octants in Morton order
+    if s < level:
+        xyz = jnp.asarray(hxyz[offs[s - 1]:offs[s]])
+        parents, n_par = _compact(out_col[-1] == GRAY, xyz, capacity[s])
+        n_par = jnp.minimum(n_par, capacity[s])
+
+    for lv in range(s + 1, level + 1):
+        colour = _classify_level(parents, n_par, size / 2 ** lv, origin, cams, pads[lv][:, None],
+                                 sat_flat, H, W, pred)
         out_par.append(parents)
-        out_col.append(colour.T)
-        gray = colour == GRAY
-        counts.append(jnp.stack([jnp.sum(colour == BLACK), jnp.sum(gray), jnp.sum(colour == WHITE)]).astype(jnp.int32))
+        out_col.append(colour)
+        counts.append(_counts(colour))
         if lv < level:
-            cap = capacity[lv]
-            # Stable compaction of the GRAY children (keeps Morton order): exclusive prefix
-            # sums over parents, then within each parent's 8 children.
-            g = gray.astype(jnp.int32)
-            per = jnp.sum(g, axis=0)
-            start = jnp.cumsum(per) - per
-            rank = jnp.asarray(np.tril(np.ones((8, 8), np.int32), -1)) @ g  # exclusive, over children
-            pos = jnp.where(gray, start[None, :] + rank, cap)
-            child = _pack(2 * xyz[None, :, :] + bits[:, None, :])
-            parents = jnp.zeros((cap,), jnp.int32).at[pos.reshape(-1)].set(child.reshape(-1), mode="drop")
-            n_par = jnp.minimum(jnp.sum(per), cap)
-    diag = _root_diag(cams, origin, size, pads[0], sat_flat, H, W)
-    vm = VoxelModel(tuple(out_par), tuple(out_col), jnp.stack(counts), origin, size,
-                    level=level, capacity=tuple(capacity))
-    return vm, diag
+            parents, n_par = _compact(colour == GRAY, _unpack(parents), capacity[lv])
+            n_par = jnp.minimum(n_par, capacity[lv])
+    return VoxelModel(tuple(out_par), tuple(out_col), jnp.stack(counts), origin, size,
+                      level=level, capacity=tuple(capacity))
+
+
+HEAD_LEVELS = 4
 
 
 @functools.lru_cache(maxsize=64)
-def _core_fn(level, capacity, H, W, batched):
-    f = functools.partial(_carve_core, level=level, capacity=capacity, H=H, W=W)
+def _core_fn(level, capacity, H, W, batched, distorted):
+    f = functools.partial(_carve_core, level=level, capacity=capacity, H=H, W=W, head=HEAD_LEVELS,
+                          distorted=distorted)
     if batched:
         f = jax.vmap(f, in_axes=(0, None, None, None, None, None, None, None))
     return jax.jit(f)
@@ -644,7 +749,7 @@ def _check_inputs(masks, cameras, level, batched):
     cameras = list(cameras)
     if not cameras or not all(isinstance(c, Camera) for c in cameras):
         raise CarveError("cameras: expected a non-empty list of jaxhand Camera")
-    if not isinstance(level, (int, np.integer)) or not 1 <= level <= MAX_LEVEL:
+    if isinstance(level, bool) or not isinstance(level, (int, np.integer)) or not 1 <= level <= MAX_LEVEL:
         raise CarveError(f"level must be an integer in 1..{MAX_LEVEL}, got {level!r}")
     m = np.asarray(masks)
     want = 4 if batched else 3
@@ -663,26 +768,27 @@ def _check_inputs(masks, cameras, level, batched):
         bad = np.argwhere(~np.isfinite(m).reshape(-1, n, H * W).all(-1))[0]
         raise SilhouetteError(f"masks: NaN or inf in view {cameras[bad[-1]].name!r}"
                               + (f" of frame {bad[0]}" if batched else ""))
-    return m, cameras, H, W
+    return m, cameras, int(level), H, W
 
 
-def _check_diag(vm, diag, cameras, level, capacity, origin, size, allow_empty, frame=None):
-    where = "" if frame is None else f"frame {frame}: "
-    counts = np.asarray(vm.counts)
-    d = np.asarray(diag)
+def _ws_text(origin, size):
+    return f"workspace (centre {np.round(origin + size / 2, 1).tolist()} mm, edge {size:g} mm)"
+
+
+def _check_views(diag, cameras, origin, size, where=""):
     for v, cam in enumerate(cameras):
-        total, outside, seen, front = (int(x) for x in d[v])
+        total, outside, seen, front = (int(x) for x in diag[v])
         if not front:
-            raise CarveError(f"{where}camera {cam.name!r}: part of the workspace (centre "
-                             f"{np.round(origin + size / 2, 1).tolist()} mm, edge {size:g} mm) is behind "
-                             "or at the camera; shrink or move the workspace")
+            raise CarveError(f"{where}camera {cam.name!r}: part of the {_ws_text(origin, size)} is behind or "
+                             "at the camera; shrink or move the workspace")
         if seen == 0:
-            raise CarveError(f"{where}camera {cam.name!r} does not see the workspace (centre "
-                             f"{np.round(origin + size / 2, 1).tolist()} mm, edge {size:g} mm)")
+            raise CarveError(f"{where}camera {cam.name!r} does not see the {_ws_text(origin, size)}")
         if outside > 0:
             raise CarveError(f"{where}camera {cam.name!r}: {outside} of {total} hand pixels lie outside the "
-                             f"projection of the workspace (centre {np.round(origin + size / 2, 1).tolist()} mm, "
-                             f"edge {size:g} mm): the workspace does not contain the hand")
+                             f"projection of the {_ws_text(origin, size)}: the workspace does not contain the hand")
+
+
+def _check_result(counts, level, capacity, origin, size, allow_empty, where=""):
     for lv in range(1, level):
         need = int(counts[lv, 1])
         if need > capacity[lv]:
@@ -691,13 +797,30 @@ def _check_diag(vm, diag, cameras, level, capacity, origin, size, allow_empty, f
                              f"capacity={_suggest(need, lv, level)}) or check the masks (a mask that covers "
                              "the whole image makes everything GRAY)")
     if not allow_empty and counts[:, 0].sum() + counts[-1, 1] == 0:
-        raise CarveError(f"{where}the silhouettes have no common volume in the workspace (centre "
-                         f"{np.round(origin + size / 2, 1).tolist()} mm, edge {size:g} mm): every octant was "
-                         "carved away; check the calibration, the masks and the workspace")
+        raise CarveError(f"{where}the silhouettes have no common volume in the {_ws_text(origin, size)}: every "
+                         "octant was carved away; check the calibration, the masks and the workspace")
 
 
 def _suggest(need, lv, level):
     return int(2 * need * 4 ** (level - 1 - lv))
+
+
+def _check_empty(sat, cameras, allow_empty):
+    if allow_empty:
+        return
+    totals = sat[..., -1, -1]
+    empty = np.argwhere(totals == 0)
+    if len(empty):
+        e = empty[0]
+        frame = f" of frame {e[0]}" if totals.ndim == 2 else ""
+        raise SilhouetteError(f"mask of camera {cameras[e[-1]].name!r}{frame} is empty (no non-zero pixel): "
+                              "nothing to carve; pass allow_empty=True to get an empty VoxelModel")
+
+
+def _effective_capacity(caps, level):
+    # Levels of the head hold every octant: their capacity is 8**l by construction.
+    s = min(HEAD_LEVELS, level)
+    return tuple(8 ** lv if lv < s else c for lv, c in enumerate(caps))
 
 
 def carve(masks, cameras: Sequence[Camera], *, level: int = 7, center=(0.0, 0.0, 0.0),
@@ -717,96 +840,90 @@ def carve(masks, cameras: Sequence[Camera], *, level: int = 7, center=(0.0, 0.0,
     that does not see the workspace or has part of it behind, hand pixels outside the
     workspace's projection, and silhouettes with no common volume.
     """
-    m, cameras, H, W = _check_inputs(masks, cameras, level, batched=False)
+    m, cameras, level, H, W = _check_inputs(masks, cameras, level, batched=False)
     origin, size = workspace_bounds(center, size)
-    caps = _resolve_capacity(capacity, int(level), size)
+    caps = _effective_capacity(_resolve_capacity(capacity, level, size), level)
+    rig_ = _rig(cameras)
+    pads = _pads(rig_.np, origin, size, float(pad), level, H, W)
     sat = _reused_sat(m)
     _check_empty(sat, cameras, allow_empty)
-    fn = _core_fn(int(level), caps, H, W, False)
-    vm, diag = fn(jax.device_put(sat, may_alias=True), *_cam_arrays(cameras),
-                  jnp.asarray(origin, jnp.float32), jnp.float32(size), jnp.float32(pad))
-    _check_diag(vm, diag, cameras, int(level), caps, origin, size, allow_empty)
+    _check_views(_root_diag(rig_.np, origin, size, pads[0], sat, H, W), cameras, origin, size)
+    vm = _core_fn(level, caps, H, W, False, rig_.distorted)(jax.device_put(sat, may_alias=True), *rig_.jax,
+                                            jnp.asarray(origin, jnp.float32), jnp.float32(size), pads)
+    _check_result(np.asarray(vm.counts), level, caps, origin, size, allow_empty)
     return vm
-
-
-def _check_empty(sat, cameras, allow_empty, frames=None):
-    totals = sat[..., -1, -1]
-    if allow_empty:
-        return
-    empty = np.argwhere(totals == 0)
-    if len(empty):
-        e = empty[0]
-        frame = f" of frame {e[0]}" if totals.ndim == 2 else ""
-        raise SilhouetteError(f"mask of camera {cameras[e[-1]].name!r}{frame} is empty (no non-zero pixel): "
-                              "nothing to carve; pass allow_empty=True to get an empty VoxelModel")
 
 
 def carve_batch(masks, cameras: Sequence[Camera], *, level: int = 7, center=(0.0, 0.0, 0.0),
                 size: float = 512.0, capacity=None, pad: float = 1.0, allow_empty: bool = False) -> VoxelModel:
     """:func:`carve` over frames of the same shapes: ``masks (B, N, H, W)`` -> a VoxelModel
-    with a leading frame axis (take one with ``vm.frame(b)``); one vmapped computation."""
-    m, cameras, H, W = _check_inputs(masks, cameras, level, batched=True)
+    with a leading frame axis (take one with ``vm.frame(b)``); one vmapped computation.
+    Errors name the frame index."""
+    m, cameras, level, H, W = _check_inputs(masks, cameras, level, batched=True)
     origin, size = workspace_bounds(center, size)
-    caps = _resolve_capacity(capacity, int(level), size)
+    caps = _effective_capacity(_resolve_capacity(capacity, level, size), level)
+    rig_ = _rig(cameras)
+    pads = _pads(rig_.np, origin, size, float(pad), level, H, W)
     sat = summed_area_tables(m)
     _check_empty(sat, cameras, allow_empty)
-    fn = _core_fn(int(level), caps, H, W, True)
-    vm, diag = fn(jax.device_put(sat, may_alias=True), *_cam_arrays(cameras),
-                  jnp.asarray(origin, jnp.float32), jnp.float32(size), jnp.float32(pad))
     for b in range(m.shape[0]):
-        _check_diag(vm.frame(b), diag[b], cameras, int(level), caps, origin, size, allow_empty, frame=b)
+        _check_views(_root_diag(rig_.np, origin, size, pads[0], sat[b], H, W), cameras, origin, size, f"frame {b}: ")
+    vm = _core_fn(level, caps, H, W, True, rig_.distorted)(jax.device_put(sat, may_alias=True), *rig_.jax,
+                                           jnp.asarray(origin, jnp.float32), jnp.float32(size), pads)
+    counts = np.asarray(vm.counts)
+    for b in range(m.shape[0]):
+        _check_result(counts[b], level, caps, origin, size, allow_empty, f"frame {b}: ")
     return vm
 
 
 # --------------------------------------------------------------------------- dense references
 
 
-def _dense_core(sat, K, dist, R, t, origin, size, base_pad, *, level, H, W, chunk):
+def _dense_core(sat, K, dist, R, t, origin, size, pads, *, level, H, W, chunk, distorted):
     _TRACES["dense"] += 1
-    cams = (K, dist, R, t)
+    cams = (K, dist if distorted else None, R, t)
     sat_flat = sat.reshape(-1)
-    pads = _distortion_pads(cams, origin, size, base_pad, level, H, W)
     n = 2 ** (level - 1)
     P = n ** 3
     ii = jnp.arange(P, dtype=jnp.int32)
     xyz = jnp.stack([ii // (n * n), (ii // n) % n, ii % n], -1)  # C order over [i, j, k]
     nchunk = -(-P // chunk)
     xyz = jnp.pad(xyz, ((0, nchunk * chunk - P), (0, 0))).reshape(nchunk, chunk, 3)
-    col = jax.lax.map(lambda p: _classify_children(p, level, origin, size, cams, pads[level],
-                                                   sat_flat, H, W).T, xyz)
+    col = jax.lax.map(lambda p: _classify_children(p, size / 2 ** level, origin, cams, pads[level][:, None],
+                                                   sat_flat, H, W, size > 0).T, xyz)
     col = col.reshape(-1, 8)[:P].reshape(n, n, n, 2, 2, 2)
-    occ = (col != WHITE).transpose(0, 3, 1, 4, 2, 5).reshape(2 * n, 2 * n, 2 * n)
-    return occ
+    return (col != WHITE).transpose(0, 3, 1, 4, 2, 5).reshape(2 * n, 2 * n, 2 * n)
 
 
 @functools.lru_cache(maxsize=16)
-def _dense_fn(level, H, W, chunk):
-    return jax.jit(functools.partial(_dense_core, level=level, H=H, W=W, chunk=chunk))
+def _dense_fn(level, H, W, chunk, distorted):
+    return jax.jit(functools.partial(_dense_core, level=level, H=H, W=W, chunk=chunk, distorted=distorted))
 
 
 def carve_dense(masks, cameras: Sequence[Camera], *, level: int = 7, center=(0.0, 0.0, 0.0),
                 size: float = 512.0, pad: float = 1.0, chunk: int = 8192) -> jax.Array:
     """The plain dense JAX reference: every voxel of the finest grid is tested with the same
     octant test (no hierarchy). Returns the occupancy ``bool (2**L,)*3`` ``[i, j, k]`` along
-    world x, y, z (a JAX array). Memory and time grow as ``8**level``."""
-    m, cameras, H, W = _check_inputs(masks, cameras, level, batched=False)
-    if level < 1:
-        raise CarveError("carve_dense: level must be >= 1")
+    world x, y, z (a JAX array). Time grows as ``8**level`` (memory is chunked)."""
+    m, cameras, level, H, W = _check_inputs(masks, cameras, level, batched=False)
     origin, size = workspace_bounds(center, size)
+    rig_ = _rig(cameras)
+    pads = _pads(rig_.np, origin, size, float(pad), level, H, W)
     sat = summed_area_tables(m)
     chunk = int(min(chunk, 8 ** (level - 1)))
-    return _dense_fn(int(level), H, W, chunk)(jax.device_put(sat, may_alias=True), *_cam_arrays(cameras),
-                                              jnp.asarray(origin, jnp.float32), jnp.float32(size),
-                                              jnp.float32(pad))
+    return _dense_fn(level, H, W, chunk, rig_.distorted)(jax.device_put(sat, may_alias=True), *rig_.jax,
+                                         jnp.asarray(origin, jnp.float32), jnp.float32(size), pads)
 
 
 def carve_numpy(masks, cameras: Sequence[Camera], *, level: int = 7, center=(0.0, 0.0, 0.0),
                 size: float = 512.0, pad: float = 1.0) -> np.ndarray:
-    """A plain NumPy dense carve (the benchmark's peer; pinhole + distortion, same test with
-    a constant pad, float64): project the ``(2**L + 1)**3`` grid corners, take each voxel's
+    """A plain NumPy dense carve (the benchmark's peer; the same test in float64, so a
+    voxel whose rectangle edge falls within rounding of a pixel boundary may differ from
+    the float32 carvers): project the ``(2**L + 1)**3`` grid corners, take each voxel's
     rectangle, look it up in the summed-area tables. Returns ``bool (2**L,)*3``."""
-    m, cameras, H, W = _check_inputs(masks, cameras, level, batched=False)
+    m, cameras, level, H, W = _check_inputs(masks, cameras, level, batched=False)
     origin, size = workspace_bounds(center, size)
+    pads = _pads(_rig(cameras).np, origin, size, float(pad), level, H, W)[level]
     sat = summed_area_tables(m)
     n = 2 ** level
     h = size / n
@@ -834,10 +951,11 @@ def carve_numpy(masks, cameras: Sequence[Camera], *, level: int = 7, center=(0.0
 
         umin, umax, vmin, vmax = win(u, np.minimum), win(u, np.maximum), win(vv, np.minimum), win(vv, np.maximum)
         front = win(z, np.minimum) > _NEAR
-        x0 = np.where(front, np.clip(np.floor(umin - pad + 0.5), 0, W), 0).astype(np.int64)
-        x1 = np.where(front, np.clip(np.floor(umax + pad + 0.5) + 1, 0, W), W).astype(np.int64)
-        y0 = np.where(front, np.clip(np.floor(vmin - pad + 0.5), 0, H), 0).astype(np.int64)
-        y1 = np.where(front, np.clip(np.floor(vmax + pad + 0.5) + 1, 0, H), H).astype(np.int64)
+        p = float(pads[v])
+        x0 = np.where(front, np.clip(np.floor(umin - p + 0.5), 0, W), 0).astype(np.int64)
+        x1 = np.where(front, np.clip(np.floor(umax + p + 0.5) + 1, 0, W), W).astype(np.int64)
+        y0 = np.where(front, np.clip(np.floor(vmin - p + 0.5), 0, H), 0).astype(np.int64)
+        y1 = np.where(front, np.clip(np.floor(vmax + p + 0.5) + 1, 0, H), H).astype(np.int64)
         S = sat[v]
         s = S[y1, x1] - S[y0, x1] - S[y1, x0] + S[y0, x0]
         occ &= s > 0
