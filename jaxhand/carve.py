@@ -116,7 +116,7 @@ class VoxelModel(eqx.Module):
 
     ``counts``: ``(level + 1, 3)`` int32, the number of BLACK, GRAY, WHITE octants per level
     (row 0 is the root, always GRAY); these are true counts even when a level overflowed.
-    ``origin``: ``(3,)`` the workspace's minimum corner (mm); ``size``: ``()`` its edge (mm).
+    ``origin``: ``(3,)`` the workspace's minimum corner (mm); ``size``: its edge (mm, static).
     Integer voxel ``[i, j, k]`` of the finest level spans ``origin + voxel_size * [i, j, k]``
     to ``+ voxel_size``, along world x, y, z.
 
@@ -129,7 +129,7 @@ class VoxelModel(eqx.Module):
     colours: tuple
     counts: jax.Array
     origin: jax.Array
-    size: jax.Array
+    size: float = eqx.field(static=True)
     level: int = eqx.field(static=True)
     capacity: tuple = eqx.field(static=True)
 
@@ -137,7 +137,7 @@ class VoxelModel(eqx.Module):
     @property
     def voxel_size(self) -> float:
         """Edge of a finest-level voxel in mm (``size / 2**level``)."""
-        return float(np.asarray(self.size).reshape(-1)[0]) / 2 ** self.level
+        return self.size / 2 ** self.level
 
     @property
     def shape(self) -> tuple[int, int, int]:
@@ -177,7 +177,7 @@ class VoxelModel(eqx.Module):
         """Per level: ``{"level", "edge_mm", "black", "gray", "white", "capacity"}``."""
         self._single("count_table()")
         c = np.asarray(self.counts)
-        edge = float(np.asarray(self.size))
+        edge = self.size
         rows = []
         for lv in range(self.level + 1):
             rows.append({"level": lv, "edge_mm": edge / 2 ** lv, "black": int(c[lv, 0]),
@@ -677,11 +677,11 @@ def _compact(gray, xyz, cap):
     return codes, jnp.sum(per)
 
 
-def _carve_core(sat, K, dist, R, t, origin, size, pads, *, level, capacity, H, W, head, distorted):
+def _carve_core(sat, K, dist, R, t, origin, pads, *, size, level, capacity, H, W, head, distorted):
     _TRACES["carve"] += 1
     cams = (K, dist if distorted else None, R, t)
     sat_flat = sat.reshape(-1)
-    pred = size > 0
+    pred = origin[0] == origin[0]  # true at run time (origin is finite), unknown to XLA
     out_par, out_col, counts = [], [], [jnp.array([0, 1, 0], jnp.int32)]
 
     # The head: every octant of levels 0..s-1 is split in one batch (tiny levels cost
@@ -690,7 +690,7 @@ def _carve_core(sat, K, dist, R, t, origin, size, pads, *, level, capacity, H, W
     # keeping the children of GRAY octants only gives exactly the level-by-level octree.
     s = min(head, level)
     hxyz, hlv, offs = _head_layout(s)
-    h = size / (2.0 ** (jnp.asarray(hlv) + 1).astype(jnp.float32))
+    h = jnp.asarray(size / 2.0 ** (hlv + 1), jnp.float32)
     col = _classify_children(jnp.asarray(hxyz), h, origin, cams, pads[jnp.asarray(hlv) + 1].T, sat_flat, H, W, pred)
     parent_gray = jnp.ones((1,), bool)
     for lv in range(1, s + 1):
@@ -713,7 +713,7 @@ def _carve_core(sat, K, dist, R, t, origin, size, pads, *, level, capacity, H, W
         if lv < level:
             parents, n_par = _compact(colour == GRAY, _unpack(parents), capacity[lv])
             n_par = jnp.minimum(n_par, capacity[lv])
-    return VoxelModel(tuple(out_par), tuple(out_col), jnp.stack(counts), origin, size,
+    return VoxelModel(tuple(out_par), tuple(out_col), jnp.stack(counts), origin, size=size,
                       level=level, capacity=tuple(capacity))
 
 
@@ -721,11 +721,11 @@ HEAD_LEVELS = 4
 
 
 @functools.lru_cache(maxsize=64)
-def _core_fn(level, capacity, H, W, batched, distorted):
-    f = functools.partial(_carve_core, level=level, capacity=capacity, H=H, W=W, head=HEAD_LEVELS,
+def _core_fn(size, level, capacity, H, W, batched, distorted):
+    f = functools.partial(_carve_core, size=size, level=level, capacity=capacity, H=H, W=W, head=HEAD_LEVELS,
                           distorted=distorted)
     if batched:
-        f = jax.vmap(f, in_axes=(0, None, None, None, None, None, None, None))
+        f = jax.vmap(f, in_axes=(0, None, None, None, None, None, None))
     return jax.jit(f)
 
 
@@ -848,8 +848,8 @@ def carve(masks, cameras: Sequence[Camera], *, level: int = 7, center=(0.0, 0.0,
     sat = _reused_sat(m)
     _check_empty(sat, cameras, allow_empty)
     _check_views(_root_diag(rig_.np, origin, size, pads[0], sat, H, W), cameras, origin, size)
-    vm = _core_fn(level, caps, H, W, False, rig_.distorted)(jax.device_put(sat, may_alias=True), *rig_.jax,
-                                            jnp.asarray(origin, jnp.float32), jnp.float32(size), pads)
+    vm = _core_fn(size, level, caps, H, W, False, rig_.distorted)(
+        jax.device_put(sat, may_alias=True), *rig_.jax, jnp.asarray(origin, jnp.float32), pads)
     _check_result(np.asarray(vm.counts), level, caps, origin, size, allow_empty)
     return vm
 
@@ -868,8 +868,8 @@ def carve_batch(masks, cameras: Sequence[Camera], *, level: int = 7, center=(0.0
     _check_empty(sat, cameras, allow_empty)
     for b in range(m.shape[0]):
         _check_views(_root_diag(rig_.np, origin, size, pads[0], sat[b], H, W), cameras, origin, size, f"frame {b}: ")
-    vm = _core_fn(level, caps, H, W, True, rig_.distorted)(jax.device_put(sat, may_alias=True), *rig_.jax,
-                                           jnp.asarray(origin, jnp.float32), jnp.float32(size), pads)
+    vm = _core_fn(size, level, caps, H, W, True, rig_.distorted)(
+        jax.device_put(sat, may_alias=True), *rig_.jax, jnp.asarray(origin, jnp.float32), pads)
     counts = np.asarray(vm.counts)
     for b in range(m.shape[0]):
         _check_result(counts[b], level, caps, origin, size, allow_empty, f"frame {b}: ")
@@ -879,7 +879,7 @@ def carve_batch(masks, cameras: Sequence[Camera], *, level: int = 7, center=(0.0
 # --------------------------------------------------------------------------- dense references
 
 
-def _dense_core(sat, K, dist, R, t, origin, size, pads, *, level, H, W, chunk, distorted):
+def _dense_core(sat, K, dist, R, t, origin, pads, *, size, level, H, W, chunk, distorted):
     _TRACES["dense"] += 1
     cams = (K, dist if distorted else None, R, t)
     sat_flat = sat.reshape(-1)
@@ -890,14 +890,15 @@ def _dense_core(sat, K, dist, R, t, origin, size, pads, *, level, H, W, chunk, d
     nchunk = -(-P // chunk)
     xyz = jnp.pad(xyz, ((0, nchunk * chunk - P), (0, 0))).reshape(nchunk, chunk, 3)
     col = jax.lax.map(lambda p: _classify_children(p, size / 2 ** level, origin, cams, pads[level][:, None],
-                                                   sat_flat, H, W, size > 0).T, xyz)
+                                                   sat_flat, H, W, origin[0] == origin[0]).T, xyz)
     col = col.reshape(-1, 8)[:P].reshape(n, n, n, 2, 2, 2)
     return (col != WHITE).transpose(0, 3, 1, 4, 2, 5).reshape(2 * n, 2 * n, 2 * n)
 
 
 @functools.lru_cache(maxsize=16)
-def _dense_fn(level, H, W, chunk, distorted):
-    return jax.jit(functools.partial(_dense_core, level=level, H=H, W=W, chunk=chunk, distorted=distorted))
+def _dense_fn(size, level, H, W, chunk, distorted):
+    return jax.jit(functools.partial(_dense_core, size=size, level=level, H=H, W=W, chunk=chunk,
+                                     distorted=distorted))
 
 
 def carve_dense(masks, cameras: Sequence[Camera], *, level: int = 7, center=(0.0, 0.0, 0.0),
@@ -911,8 +912,8 @@ def carve_dense(masks, cameras: Sequence[Camera], *, level: int = 7, center=(0.0
     pads = _pads(rig_.np, origin, size, float(pad), level, H, W)
     sat = summed_area_tables(m)
     chunk = int(min(chunk, 8 ** (level - 1)))
-    return _dense_fn(level, H, W, chunk, rig_.distorted)(jax.device_put(sat, may_alias=True), *rig_.jax,
-                                         jnp.asarray(origin, jnp.float32), jnp.float32(size), pads)
+    return _dense_fn(size, level, H, W, chunk, rig_.distorted)(
+        jax.device_put(sat, may_alias=True), *rig_.jax, jnp.asarray(origin, jnp.float32), pads)
 
 
 def carve_numpy(masks, cameras: Sequence[Camera], *, level: int = 7, center=(0.0, 0.0, 0.0),

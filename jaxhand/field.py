@@ -1,0 +1,368 @@
+"""The voxel model as a field the fitters can sample: inside test, distance, direction.
+
+:func:`build_field` turns a :class:`~jaxhand.carve.VoxelModel` into a :class:`Field`: a
+fixed-size cubic crop (``crop`` cells a side, the same shapes for every frame) centred on
+the model, holding
+
+* ``occ``: the occupancy of each cell (a cell is occupied when any model voxel in it is);
+* ``sdf``: a signed distance at each cell centre (mm): outside, the distance from the
+  centre to the nearest occupied cell centre minus half a cell; inside, minus the distance
+  to the nearest empty cell centre minus half a cell. The zero crossing of its trilinear
+  interpolation therefore runs through the faces between occupied and empty cells, i.e.
+  along the voxel model's surface. It is exact at cell centres up to ``max_dist`` mm
+  outside (the clamp beyond) and ``max_inside`` mm inside.
+
+The distance transform is the exact separable squared-EDT (one min-plus pass per axis,
+Saito-Toriwaki / Felzenszwalb's decomposition), each pass limited to a window of
+``max_dist`` mm: within the window it is exact, beyond it the value is clamped. Its cost is
+``crop**3 * (2 W + 1) * 3`` small-integer operations, proportional to the region the hand
+occupies, not to the 512 mm workspace. Everything is jittable: the fitter may build the
+field inside its own ``jax.jit``.
+
+Sampling (all jittable and differentiable in the points, cheap for a few thousand points):
+:func:`field_distance` (trilinear; 0 inside unless ``signed``), :func:`field_inside` (the
+cell containing the point is occupied), :func:`field_direction` (unit vector toward the
+model: minus the normalised gradient of the distance; zero inside; toward the model's
+centroid where the distance is clamped) and :func:`field_sample` (all three at once).
+Points outside the crop read the crop's border (clamped distance when the crop holds the
+model with its margin, see ``Field.truncated``).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import warnings
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .carve import BLACK, GRAY, VoxelModel, _unpack, _CHILD_BITS
+from .errors import CarveError
+
+__all__ = ["Field", "build_field", "field_distance", "field_inside", "field_direction", "field_sample",
+           "default_crop"]
+
+_BIG = 30000  # "no site within the window" in the int16 squared distances
+
+
+class Field(eqx.Module):
+    """A distance field on a ``(crop, crop, crop)`` grid of cubic cells.
+
+    ``sdf``: ``(C, C, C)`` float32 signed distance at cell centres (mm, < 0 inside, clamped
+    to ``[-max_inside, max_dist]``); ``occ``: ``(C, C, C)`` bool occupied cells; ``origin``:
+    ``(3,)`` world position (mm) of the crop's minimum corner (cell ``[i, j, k]`` spans
+    ``origin + cell * [i, j, k]`` to ``+ cell``); ``cell``: edge (mm, static); ``centroid``:
+    ``(3,)`` mean of the occupied cell centres (mm; the crop centre for an empty model);
+    ``truncated``: ``()`` bool, the model with its ``max_dist`` margin does not fit the crop
+    (distances near the crop border are then too large); ``empty``: ``()`` bool.
+    """
+
+    sdf: jax.Array
+    occ: jax.Array
+    origin: jax.Array
+    centroid: jax.Array
+    truncated: jax.Array
+    empty: jax.Array
+    cell: float = eqx.field(static=True)
+    max_dist: float = eqx.field(static=True)
+    max_inside: float = eqx.field(static=True)
+
+    @property
+    def crop(self) -> int:
+        return int(self.sdf.shape[-1])
+
+    def centers(self) -> jax.Array:
+        """``(C, C, C, 3)`` cell centres (mm)."""
+        c = (jnp.arange(self.crop, dtype=jnp.float32) + 0.5) * self.cell
+        g = jnp.stack(jnp.meshgrid(c, c, c, indexing="ij"), -1)
+        return self.origin + g
+
+
+def default_crop(cell: float, *, extent_mm: float = 384.0) -> int:
+    """Default crop (cells a side) for cells of ``cell`` mm: ``extent_mm`` (a 250 mm hand
+    box plus a 64 mm margin each side) rounded up to a multiple of 8."""
+    return int(-(-math.ceil(extent_mm / cell) // 8) * 8)
+
+
+# --------------------------------------------------------------------------- occupancy crop
+
+
+def _occupied_lists(vm: VoxelModel):
+    """Per level ``l`` (1..L): ``(coords (8 * cap, 3) int32, occupied (8 * cap,) bool)``."""
+    out = []
+    for lv in range(1, vm.level + 1):
+        par = _unpack(vm.parents[lv - 1])  # (cap, 3)
+        col = vm.colours[lv - 1]  # (8, cap)
+        xyz = (2 * par[None, :, :] + jnp.asarray(_CHILD_BITS)[:, None, :]).reshape(-1, 3)
+        occ = (col == BLACK) | ((col == GRAY) if lv == vm.level else False)
+        out.append((xyz, occ.reshape(-1)))
+    return out
+
+
+def _bbox(lists, F):
+    """Bounds (inclusive, cells at level F) of the occupied octants and whether any."""
+    lo = jnp.full((3,), 2 ** 30, jnp.int32)
+    hi = jnp.full((3,), -(2 ** 30), jnp.int32)
+    for lv, (xyz, occ) in enumerate(lists, start=1):
+        if lv <= F:
+            a, b = xyz << (F - lv), ((xyz + 1) << (F - lv)) - 1
+        else:
+            a = b = xyz >> (lv - F)
+        lo = jnp.minimum(lo, jnp.min(jnp.where(occ[:, None], a, 2 ** 30), axis=0))
+        hi = jnp.maximum(hi, jnp.max(jnp.where(occ[:, None], b, -(2 ** 30)), axis=0))
+    return lo, hi, jnp.all(hi >= lo)
+
+
+def _scatter_true(grid, rel, ok):
+    # 3-D indices on the 3-D grid: a flattened view makes XLA emit the producer of ``grid``
+    # as one flat loop with per-cell index arithmetic (10x slower).
+    S = grid.shape[0]
+    inb = ok & jnp.all((rel >= 0) & (rel < S), axis=-1)
+    rel = jnp.where(inb[:, None], rel, S)
+    return grid.at[rel[:, 0], rel[:, 1], rel[:, 2]].set(True, mode="drop")
+
+
+def _crop_occupancy(lists, o_F, F, C, pred):
+    """Occupancy ``(C, C, C)`` at level F of the crop starting at cell ``o_F`` (3,), built
+    coarse to fine: the grid of level l covers the crop, is upsampled x2 into level l + 1
+    and receives that level's BLACK octants; octants finer than F land in their cell."""
+    size_at = lambda lv: ((C - 1) >> (F - lv)) + 2
+    # Per-level crop origins, computed once into a buffer: left in the fusions, XLA would
+    # re-derive these scalars for every cell of the grids.
+    offs = _materialise(pred, lambda o: jnp.stack([o >> (F - lv) for lv in range(F + 1)]), o_F)  # (F + 1, 3)
+    grid = jnp.zeros((size_at(1),) * 3, bool)
+    for lv in range(1, F + 1):
+        if lv > 1:
+            S = size_at(lv)
+            up = jnp.broadcast_to(grid[:, None, :, None, :, None], (grid.shape[0], 2) * 3).reshape(
+                (2 * grid.shape[0],) * 3)
+            d = offs[lv] - 2 * offs[lv - 1]  # 0 or 1
+            grid = jax.lax.dynamic_slice(up, (d[0], d[1], d[2]), (S, S, S))
+        xyz, occ = lists[lv - 1]
+        grid = _scatter_true(grid, xyz - offs[lv], occ)
+    for lv in range(F + 1, len(lists) + 1):
+        xyz, occ = lists[lv - 1]
+        grid = _scatter_true(grid, (xyz >> (lv - F)) - offs[F], occ)
+    return grid[:C, :C, :C]
+
+
+# --------------------------------------------------------------------------- distance transform
+
+
+def _materialise(pred, f, x):
+    # A conditional's branch is a fusion boundary (``pred`` is true at run time but unknown
+    # to the compiler): without it XLA fuses, e.g., the next pass's 2 W + 1 shifted reads
+    # into this pass's and recomputes it (2 W + 1)**2 times.
+    return jax.lax.cond(pred, f, lambda x: jax.tree.map(jnp.zeros_like, jax.eval_shape(f, x)), x)
+
+
+def _minplus(g, axis, W):
+    """``out[x] = min_{|d| <= W} g[x + d] + d**2`` along ``axis`` (int16, sites outside
+    the array count as absent)."""
+    pad = [(0, 0)] * 3
+    pad[axis] = (W, W)
+    gp = jnp.pad(g, pad, constant_values=_BIG)
+    n = g.shape[axis]
+    out = g
+    for d in range(1, W + 1):
+        dd = jnp.int16(d * d)
+        out = jnp.minimum(out, jax.lax.slice_in_dim(gp, W + d, W + d + n, axis=axis) + dd)
+        out = jnp.minimum(out, jax.lax.slice_in_dim(gp, W - d, W - d + n, axis=axis) + dd)
+    return jnp.minimum(out, _BIG)
+
+
+def _sq_edt(sites, W, pred):
+    """Squared distance (cells^2, int16) from each cell centre to the nearest site, exact
+    up to ``W`` cells (beyond: >= W**2 + 1 or ``_BIG``)."""
+    g = jnp.where(sites, jnp.int16(0), jnp.int16(_BIG))
+    for ax in range(3):
+        g = _materialise(pred, functools.partial(_minplus, axis=ax, W=W), g)
+    return g
+
+
+def _field_core(vm: VoxelModel, *, F, C, Wo, Wi, max_dist, max_inside):
+    cell = vm.size / 2 ** F
+    lists = _occupied_lists(vm)
+    lo, hi, any_occ = _bbox(lists, F)
+    centre = jnp.where(any_occ, (lo + hi + 1) // 2, 2 ** (F - 1))
+    o_F = (centre - C // 2).astype(jnp.int32)
+    pred = vm.origin[0] == vm.origin[0]  # true at run time (finite origin), unknown to XLA
+    occ = _crop_occupancy(lists, o_F, F, C, pred)
+    d_out = jnp.sqrt(_sq_edt(occ, Wo, pred).astype(jnp.float32))
+    d_in = jnp.sqrt(_sq_edt(~occ, Wi, pred).astype(jnp.float32))
+    sdf = jnp.where(occ, -(d_in - 0.5) * cell, (d_out - 0.5) * cell)
+    sdf = jnp.clip(sdf, -max_inside, max_dist).astype(jnp.float32)
+    origin = vm.origin + o_F.astype(jnp.float32) * cell
+    # Centroid of the occupied cells (the fallback target of far points).
+    ii = (jnp.arange(C, dtype=jnp.float32) + 0.5)
+    w = occ.astype(jnp.float32)
+    n = jnp.sum(w)
+    cx = jnp.sum(w.sum((1, 2)) * ii)
+    cy = jnp.sum(w.sum((0, 2)) * ii)
+    cz = jnp.sum(w.sum((0, 1)) * ii)
+    cen_cells = jnp.where(n > 0, jnp.stack([cx, cy, cz]) / jnp.maximum(n, 1.0), C / 2.0)
+    m_cells = int(math.ceil(max_dist / cell))
+    truncated = any_occ & (jnp.any(lo - o_F < m_cells) | jnp.any(o_F + C - 1 - hi < m_cells))
+    return Field(sdf, occ, origin, origin + cen_cells * cell, truncated, ~any_occ,
+                 cell=float(cell), max_dist=float(max_dist), max_inside=float(max_inside))
+
+
+def _field_any(vm, **kw):
+    core = functools.partial(_field_core, **kw)
+    if vm.counts.ndim == 3:  # frames one after the other: keeps each frame's passes unfused
+        return jax.lax.map(core, vm)
+    return core(vm)
+
+
+_field_jit = jax.jit(_field_any, static_argnames=("F", "C", "Wo", "Wi", "max_dist", "max_inside"))
+
+
+def _is_traced(x) -> bool:
+    return isinstance(x, jax.core.Tracer)
+
+
+def build_field(vm: VoxelModel, *, level: int | None = None, crop: int | None = None,
+                max_dist: float = 64.0, max_inside: float = 12.0, cell_mm: float | None = None) -> Field:
+    """The distance field of a voxel model (see the module docstring).
+
+    ``level``: the field's resolution level (cell = ``vm.size / 2**level``; default
+    ``min(vm.level, 7)``, i.e. 4 mm cells for the 512 mm root: a level 8 model is reduced
+    to 4 mm cells, a cell being occupied when any of its voxels is); ``crop``: cells a side
+    (default :func:`default_crop`, 96 at 4 mm = 384 mm); ``max_dist`` / ``max_inside``:
+    clamps (mm) outside / inside. ``cell_mm`` is an alternative to ``level``.
+
+    Jittable: called inside ``jax.jit`` it traces inline (the model's level, capacities and
+    workspace size are static fields, so the shapes are known); called eagerly it runs one
+    cached jitted computation per static configuration and warns when the model does not
+    fit the crop with its margin (``Field.truncated``). A batched model (from
+    ``carve_batch``) gives a batched field.
+    """
+    if not isinstance(vm, VoxelModel):
+        raise CarveError(f"build_field: expected a VoxelModel, got {type(vm).__name__}")
+    if cell_mm is not None:
+        if level is not None:
+            raise CarveError("build_field: pass level or cell_mm, not both")
+        level = int(round(math.log2(vm.size / float(cell_mm))))
+    F = min(vm.level, 7) if level is None else int(level)
+    if not 1 <= F <= vm.level:
+        raise CarveError(f"build_field: level must be in 1..{vm.level} (the model's level), got {level}")
+    if not (max_dist > 0 and max_inside > 0):
+        raise CarveError(f"build_field: max_dist and max_inside must be > 0 mm, got {max_dist}, {max_inside}")
+    cell = vm.size / 2 ** F
+    C = default_crop(cell) if crop is None else int(crop)
+    if C < 8:
+        raise CarveError(f"build_field: crop must be >= 8 cells, got {crop}")
+    kw = dict(F=F, C=C, Wo=int(math.ceil(max_dist / cell + 0.5)), Wi=int(math.ceil(max_inside / cell + 0.5)),
+              max_dist=float(max_dist), max_inside=float(max_inside))
+    if _is_traced(vm.counts) or _is_traced(vm.origin):
+        return _field_any(vm, **kw)
+    field = _field_jit(vm, **kw)
+    if np.any(np.asarray(field.truncated)):
+        warnings.warn(f"build_field: the voxel model with a {max_dist:g} mm margin does not fit the "
+                      f"{C} x {cell:g} mm = {C * cell:g} mm crop; distances near the crop border are "
+                      "over-estimated (pass a larger crop=)", RuntimeWarning, stacklevel=2)
+    return field
+
+
+# --------------------------------------------------------------------------- sampling
+
+
+_CORNERS = [(dx, dy, dz) for dx in (0, 1) for dy in (0, 1) for dz in (0, 1)]
+
+
+def _check_field(field, pts, what):
+    if not isinstance(field, Field):
+        raise CarveError(f"{what}: expected a Field, got {type(field).__name__}")
+    if field.sdf.ndim != 3:
+        raise CarveError(f"{what}: this Field holds several frames; sample one with jax.vmap or "
+                         "jax.tree.map(lambda x: x[b], field)")
+    pts = jnp.asarray(pts, jnp.float32)
+    if pts.ndim < 1 or pts.shape[-1] != 3:
+        raise CarveError(f"{what}: points must have shape (..., 3), got {pts.shape}")
+    return pts
+
+
+def _trilinear(field, pts):
+    """Trilinear ``sdf`` at ``pts (..., 3)`` and its gradient (mm/mm) ``(..., 3)``; outside
+    the crop the coordinates are clamped to its border cells (gradient 0 across)."""
+    C = field.crop
+    q = (pts - field.origin) / field.cell - 0.5  # cell-centre coordinates
+    qc = jnp.clip(q, 0.0, C - 1.0)
+    i0 = jnp.clip(jnp.floor(qc).astype(jnp.int32), 0, C - 2)
+    f = qc - i0.astype(jnp.float32)
+    base = (i0[..., 0] * C + i0[..., 1]) * C + i0[..., 2]
+    flat = field.sdf.reshape(-1)
+    v = {c: flat.at[base + (c[0] * C + c[1]) * C + c[2]].get(mode="promise_in_bounds") for c in _CORNERS}
+    fx, fy, fz = f[..., 0], f[..., 1], f[..., 2]
+    lerp = lambda a, b, t: a + (b - a) * t
+    c00 = lerp(v[0, 0, 0], v[0, 0, 1], fz)
+    c01 = lerp(v[0, 1, 0], v[0, 1, 1], fz)
+    c10 = lerp(v[1, 0, 0], v[1, 0, 1], fz)
+    c11 = lerp(v[1, 1, 0], v[1, 1, 1], fz)
+    c0, c1 = lerp(c00, c01, fy), lerp(c10, c11, fy)
+    val = lerp(c0, c1, fx)
+    gx = c1 - c0
+    gy = lerp(c01 - c00, c11 - c10, fx)
+    gz = lerp(lerp(v[0, 0, 1] - v[0, 0, 0], v[0, 1, 1] - v[0, 1, 0], fy),
+              lerp(v[1, 0, 1] - v[1, 0, 0], v[1, 1, 1] - v[1, 1, 0], fy), fx)
+    inside_crop = (q >= 0.0) & (q <= C - 1.0)
+    grad = jnp.where(inside_crop, jnp.stack([gx, gy, gz], -1), 0.0) / field.cell
+    return val, grad
+
+
+def _inside(field, pts):
+    C = field.crop
+    idx = jnp.floor((pts - field.origin) / field.cell).astype(jnp.int32)
+    ok = jnp.all((idx >= 0) & (idx < C), axis=-1)
+    idx = jnp.clip(idx, 0, C - 1)
+    flat = (idx[..., 0] * C + idx[..., 1]) * C + idx[..., 2]
+    return ok & field.occ.reshape(-1).at[flat].get(mode="promise_in_bounds")
+
+
+def _direction(field, pts, grad, inside):
+    g2 = jnp.sum(grad * grad, axis=-1, keepdims=True)
+    to_c = field.centroid - pts
+    c2 = jnp.sum(to_c * to_c, axis=-1, keepdims=True)
+    # NaN-safe normalisations (double where): no NaN in values or in gradients.
+    big = g2 > 1e-8
+    d_grad = -grad / jnp.sqrt(jnp.where(big, g2, 1.0))
+    d_cen = to_c / jnp.sqrt(jnp.where(c2 > 1e-12, c2, 1.0))
+    d = jnp.where(big, d_grad, jnp.where(c2 > 1e-12, d_cen, 0.0))
+    return jnp.where(inside[..., None], 0.0, d)
+
+
+def field_distance(field: Field, pts, *, signed: bool = False) -> jax.Array:
+    """Distance (mm) of points ``(..., 3)`` to the voxel model, trilinear in the cell-centre
+    values: 0 inside (``signed``: negative inside, down to ``-max_inside``), positive
+    outside, clamped at ``max_dist``. Differentiable in ``pts`` almost everywhere."""
+    pts = _check_field(field, pts, "field_distance")
+    val, _ = _trilinear(field, pts)
+    return val if signed else jnp.maximum(val, 0.0)
+
+
+def field_inside(field: Field, pts) -> jax.Array:
+    """Whether each point ``(..., 3)`` lies in an occupied cell of the field (bool)."""
+    pts = _check_field(field, pts, "field_inside")
+    return _inside(field, pts)
+
+
+def field_direction(field: Field, pts) -> jax.Array:
+    """Unit direction ``(..., 3)`` from each point toward the voxel model (the paper's
+    attraction force): minus the normalised gradient of the distance; zero for points
+    inside (:func:`field_inside`); toward the model's centroid where the distance is flat
+    (beyond ``max_dist``)."""
+    pts = _check_field(field, pts, "field_direction")
+    _, grad = _trilinear(field, pts)
+    return _direction(field, pts, grad, _inside(field, pts))
+
+
+def field_sample(field: Field, pts, *, signed: bool = False):
+    """``(distance (...), direction (..., 3), inside (...))`` in one pass (8 + 1 look-ups
+    a point); the same values as the three functions."""
+    pts = _check_field(field, pts, "field_sample")
+    val, grad = _trilinear(field, pts)
+    inside = _inside(field, pts)
+    return (val if signed else jnp.maximum(val, 0.0)), _direction(field, pts, grad, inside), inside
