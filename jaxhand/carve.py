@@ -317,8 +317,9 @@ def default_capacity(level: int, *, size: float = 512.0, area_mm2: float = 2.0e5
     """Default GRAY capacity per level ``0..level-1`` (level ``level`` keeps no GRAY list).
 
     A GRAY octant straddles the visual hull's surface, so their number grows like the hull's
-    area over an octant's face: ``capacity[l] = min(8**l, ceil(area_mm2 / edge_l**2))``
-    rounded up to a multiple of 64. The default ``area_mm2`` is about twice what the
+    area over an octant's face: ``capacity[l] = min(8**l, max(512, ceil(area_mm2 / edge_l**2)))``
+    rounded up to a multiple of 64 (the floor leaves coarse levels room for the wide pads
+    of strongly distorted cameras). The default ``area_mm2`` is about twice what the
     simulated hand needs in its worst tested poses (6469 GRAY at level 7 of the 512 mm
     cube, capacity 12544; 1315 at level 6, capacity 3136). The last level's work is
     ``8 * capacity[level - 1]`` octants, so this is also what the carve costs.
@@ -328,7 +329,7 @@ def default_capacity(level: int, *, size: float = 512.0, area_mm2: float = 2.0e5
     caps = [1]
     for lv in range(1, int(level)):
         edge = size / 2 ** lv
-        c = int(math.ceil(area_mm2 / edge ** 2))
+        c = max(int(math.ceil(area_mm2 / edge ** 2)), 512)  # coarse levels: room for distortion pads
         caps.append(min(8 ** lv, -(-c // 64) * 64))
     return tuple(caps)
 
@@ -337,11 +338,12 @@ def _resolve_capacity(capacity, level, size):
     if capacity is None:
         return default_capacity(level, size=size)
     if isinstance(capacity, (int, np.integer)):
-        # A single number is the capacity of the last GRAY level; coarser levels scale by 1/4.
+        # A single number is the capacity of the last GRAY level; coarser levels scale by
+        # 1/4 a level (with the default's floor of 512).
         caps = [1]
         for lv in range(1, level):
             c = int(math.ceil(int(capacity) / 4 ** (level - 1 - lv)))
-            caps.append(min(8 ** lv, max(8, c)))
+            caps.append(min(8 ** lv, c if lv == level - 1 else max(c, 512)))
         return tuple(caps)
     caps = tuple(int(c) for c in capacity)
     if len(caps) != level:
