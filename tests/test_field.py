@@ -1,0 +1,210 @@
+"""Tests of jaxhand.field: values at cell centres against an exact EDT, trilinear gradients
+against finite differences, directions, inside test, jit, batching, truncation."""
+
+from __future__ import annotations
+
+import os
+import sys
+import warnings
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, os.path.dirname(__file__))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+from scipy import ndimage  # noqa: E402
+
+from jaxhand import carve as C  # noqa: E402
+from jaxhand import field as Fd  # noqa: E402
+from jaxhand.errors import CarveError  # noqa: E402
+from test_carve import SIM, small_masks  # noqa: E402
+
+NAME = SIM[1] if SIM else "spread"
+
+
+@pytest.fixture(scope="module")
+def model7():
+    cams, masks, shape = small_masks(NAME)
+    return C.carve(masks, cams, level=7), shape
+
+
+@pytest.fixture(scope="module")
+def field7(model7):
+    return Fd.build_field(model7[0])
+
+
+def _crop_offset(vm, f):
+    return np.round((np.asarray(f.origin, np.float64) - np.asarray(vm.origin, np.float64)) / f.cell).astype(int)
+
+
+def test_crop_occupancy_is_the_model(model7, field7):
+    vm, f = model7[0], field7
+    assert f.crop == 96 and f.cell == pytest.approx(4.0)
+    assert not bool(f.truncated) and not bool(f.empty)
+    occ = vm.occupancy()
+    ijk = np.argwhere(occ) - _crop_offset(vm, f)
+    assert np.all((ijk >= 0) & (ijk < f.crop))
+    want = np.zeros((f.crop,) * 3, bool)
+    want[tuple(ijk.T)] = True
+    np.testing.assert_array_equal(np.asarray(f.occ), want)
+
+
+def test_values_at_cell_centres_match_exact_edt(field7):
+    f = field7
+    occ = np.asarray(f.occ)
+    sdf = np.asarray(f.sdf)
+    d_out = ndimage.distance_transform_edt(~occ) * f.cell - f.cell / 2  # centre to nearest occupied centre
+    d_in = ndimage.distance_transform_edt(occ) * f.cell - f.cell / 2
+    out = ~occ
+    near = out & (d_out <= f.max_dist)
+    np.testing.assert_allclose(sdf[near], d_out[near], atol=1e-3)
+    np.testing.assert_allclose(sdf[out & ~near], f.max_dist)  # clamped beyond
+    inner = occ & (d_in <= f.max_inside)
+    np.testing.assert_allclose(sdf[inner], -d_in[inner], atol=1e-3)
+    assert np.all(sdf[occ] < 0) and np.all(sdf[out] > 0)
+    # sampling exactly at the centres returns the grid values
+    centres = np.asarray(f.centers()).reshape(-1, 3)
+    pick = np.random.default_rng(0).choice(len(centres), 4000, replace=False)
+    got = np.asarray(Fd.field_distance(f, centres[pick], signed=True))
+    np.testing.assert_allclose(got, sdf.reshape(-1)[pick], atol=1e-3)
+
+
+def test_distance_is_correct_60mm_out(model7, field7):
+    """Against the brute-force distance to the model's voxel centres (no crop involved)."""
+    vm, f = model7[0], field7
+    vc = vm.centers().astype(np.float64)
+    rng = np.random.default_rng(1)
+    lo, hi = vm.bounds()
+    pts = (lo - 70.0) + rng.random((600, 3)) * (hi - lo + 140.0)
+    q = (pts - np.asarray(f.origin)) / f.cell
+    pts = np.asarray(f.origin) + (np.floor(q) + 0.5) * f.cell  # cell centres (exact there)
+    d = np.sqrt(((pts[:, None, :] - vc[None]) ** 2).sum(-1)).min(1) - f.cell / 2
+    got = np.asarray(Fd.field_distance(f, pts))
+    inside = d <= 0
+    ok = (~inside) & (d <= 60.0)
+    assert ok.sum() > 100
+    np.testing.assert_allclose(got[ok], d[ok], atol=1e-3)
+    assert np.all(got[inside] == 0)
+    far = d > f.max_dist + 1e-3
+    np.testing.assert_allclose(got[far], f.max_dist)
+
+
+def test_gradient_matches_finite_differences(field7):
+    f = field7
+    rng = np.random.default_rng(2)
+    occ = np.asarray(f.occ)
+    # points within ~30 mm of the model, kept away from cell-centre planes (kinks of trilinear)
+    ijk = np.argwhere(ndimage.binary_dilation(occ, iterations=6) & ~occ)
+    ijk = ijk[rng.choice(len(ijk), 300, replace=False)]
+    frac = 0.2 + 0.6 * rng.random((300, 3))
+    pts = jnp.asarray(np.asarray(f.origin) + (ijk + 0.5 + frac) * f.cell, jnp.float32)
+    g = jax.vmap(jax.grad(lambda p: Fd.field_distance(f, p)))(pts)
+    eps = 0.05
+    fd = np.stack([(np.asarray(Fd.field_distance(f, pts + eps * e)) - np.asarray(Fd.field_distance(f, pts - eps * e)))
+                   / (2 * eps) for e in np.eye(3, dtype=np.float32)], -1)
+    np.testing.assert_allclose(np.asarray(g), fd, atol=2e-3)
+    # the analytic gradient used for directions is that of the signed distance
+    _, grad = Fd._trilinear(f, pts)
+    gs = jax.vmap(jax.grad(lambda p: Fd.field_distance(f, p, signed=True)))(pts)
+    np.testing.assert_allclose(np.asarray(grad), np.asarray(gs), atol=1e-4)
+    # jacfwd agrees with grad
+    np.testing.assert_allclose(np.asarray(jax.vmap(jax.jacfwd(lambda p: Fd.field_distance(f, p)))(pts)),
+                               np.asarray(g), atol=1e-5)
+
+
+def test_direction_and_inside(model7, field7):
+    vm, f = model7
+    f = field7
+    occ_model = vm.occupancy()
+    centres = vm.centers()
+    assert np.all(np.asarray(Fd.field_inside(f, centres)))
+    assert np.all(np.asarray(Fd.field_distance(f, centres)) == 0)
+    np.testing.assert_array_equal(np.asarray(Fd.field_direction(f, centres)), 0.0)
+    # points 5-40 mm outside: unit directions that lead toward the model
+    rng = np.random.default_rng(3)
+    lo, hi = vm.bounds()
+    pts = lo - 40 + rng.random((3000, 3)) * (hi - lo + 80)
+    d = np.asarray(Fd.field_distance(f, pts))
+    pts = pts[(d > 5) & (d < 40)][:500]
+    d = np.asarray(Fd.field_distance(f, pts))
+    u = np.asarray(Fd.field_direction(f, pts))
+    np.testing.assert_allclose(np.linalg.norm(u, axis=1), 1.0, atol=1e-5)
+    assert not np.any(np.asarray(Fd.field_inside(f, pts)))
+    step = np.asarray(Fd.field_distance(f, pts + 2.0 * u))
+    assert np.mean(step < d - 1.0) > 0.95
+    # one-pass sampler agrees
+    ds, us, ins = Fd.field_sample(f, pts)
+    np.testing.assert_allclose(np.asarray(ds), d)
+    np.testing.assert_allclose(np.asarray(us), u)
+    # far away: clamped distance, direction toward the centroid
+    far = np.asarray(f.centroid) + np.array([[400.0, 0, 0], [0, -500.0, 0]])
+    np.testing.assert_allclose(np.asarray(Fd.field_distance(f, far)), f.max_dist)
+    uf = np.asarray(Fd.field_direction(f, far))
+    np.testing.assert_allclose(uf, [[-1, 0, 0], [0, 1, 0]], atol=1e-5)
+    del occ_model
+
+
+def test_surface_points_inside_and_near(model7, field7):
+    _, shape = model7
+    pts = shape.surface_points(3000)
+    assert np.all(np.asarray(Fd.field_inside(field7, pts)))
+    assert np.all(np.asarray(Fd.field_distance(field7, pts)) < 0.5 * field7.cell + 1e-4)
+
+
+def test_build_inside_jit_and_sampling_in_jit(model7, field7):
+    vm = model7[0]
+
+    @jax.jit
+    def f(vm, pts):
+        fld = Fd.build_field(vm)
+        d, u, ins = Fd.field_sample(fld, pts)
+        return d, fld.sdf
+
+    pts = jnp.asarray(vm.centers()[:50] + 10.0)
+    d, sdf = f(vm, pts)
+    np.testing.assert_allclose(np.asarray(sdf), np.asarray(field7.sdf))
+    np.testing.assert_allclose(np.asarray(d), np.asarray(Fd.field_distance(field7, pts)))
+    # the eager path compiles once per configuration
+    n = Fd._field_jit._cache_size()
+    Fd.build_field(vm)
+    assert Fd._field_jit._cache_size() == n
+
+
+def test_batched_and_level8_and_truncated():
+    cams, m1, _ = small_masks(SIM[0] if SIM else "open")
+    m2 = small_masks(NAME)[1]
+    vb = C.carve_batch(np.stack([m1, m2]), cams, level=6)
+    fb = Fd.build_field(vb)
+    assert fb.sdf.shape == (2, 48, 48, 48)
+    for b in range(2):
+        one = Fd.build_field(vb.frame(b))
+        np.testing.assert_allclose(np.asarray(fb.sdf[b]), np.asarray(one.sdf))
+    with pytest.raises(CarveError, match="several frames"):
+        Fd.field_distance(fb, np.zeros((1, 3)))
+    # a level 8 model gives a 4 mm field whose cells are occupied when any voxel is
+    vm8 = C.carve(m1, cams, level=8)
+    f8 = Fd.build_field(vm8)
+    assert f8.cell == pytest.approx(4.0)
+    occ8 = vm8.occupancy().reshape(128, 2, 128, 2, 128, 2).any((1, 3, 5))
+    ijk = np.argwhere(occ8) - _crop_offset(vm8, f8)
+    want = np.zeros((f8.crop,) * 3, bool)
+    want[tuple(ijk.T)] = True
+    np.testing.assert_array_equal(np.asarray(f8.occ), want)
+    # a crop too small for the model and its margin is flagged
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        small = Fd.build_field(vb.frame(0), crop=16)
+    assert bool(small.truncated) and any("crop" in str(x.message) for x in w)
+    with pytest.raises(CarveError, match="level"):
+        Fd.build_field(vb.frame(0), level=7)
+
+
+def test_empty_model_field():
+    cams, masks, _ = small_masks(NAME)
+    vm = C.carve(np.zeros_like(masks), cams, level=6, allow_empty=True)
+    f = Fd.build_field(vm)
+    assert bool(f.empty)
+    np.testing.assert_allclose(np.asarray(f.sdf), f.max_dist)
+    assert not np.any(np.asarray(Fd.field_inside(f, np.zeros((3, 3)))))
