@@ -114,8 +114,8 @@ class VoxelModel(eqx.Module):
     lists hold every octant of the level above (capacity ``8**l``), with the children of
     non-GRAY ones marked UNUSED; the tree is the same as level by level.
 
-    ``counts``: ``(level + 1, 3)`` int32, the number of BLACK, GRAY, WHITE octants per level
-    (row 0 is the root, always GRAY); these are true counts even when a level overflowed.
+    ``counts`` (a property): ``(level + 1, 3)`` the number of BLACK, GRAY, WHITE octants per
+    level (row 0 is the root, always GRAY).
     ``origin``: ``(3,)`` the workspace's minimum corner (mm); ``size``: its edge (mm, static).
     Integer voxel ``[i, j, k]`` of the finest level spans ``origin + voxel_size * [i, j, k]``
     to ``+ voxel_size``, along world x, y, z.
@@ -127,7 +127,6 @@ class VoxelModel(eqx.Module):
 
     parents: tuple
     colours: tuple
-    counts: jax.Array
     origin: jax.Array
     size: float = eqx.field(static=True)
     level: int = eqx.field(static=True)
@@ -147,7 +146,19 @@ class VoxelModel(eqx.Module):
 
     @property
     def batch_shape(self) -> tuple:
-        return tuple(self.counts.shape[:-2])
+        return tuple(self.origin.shape[:-1])
+
+    @property
+    def counts(self):
+        """``(..., level + 1, 3)`` int32: BLACK, GRAY, WHITE octants per level (row 0: the
+        root, GRAY). Counted from the colours (NumPy when concrete, JAX under a trace); a
+        level's counts are exact even when the next level overflowed."""
+        xp = jnp if isinstance(self.origin, jax.core.Tracer) else np
+        rows = [xp.broadcast_to(xp.asarray([0, 1, 0], xp.int32), (*self.batch_shape, 3))]
+        for col in self.colours:
+            c = xp.asarray(col)
+            rows.append(xp.stack([xp.sum(c == k, axis=(-2, -1)) for k in (BLACK, GRAY, WHITE)], -1).astype(xp.int32))
+        return xp.stack(rows, -2)
 
     def frame(self, b: int) -> "VoxelModel":
         """Frame ``b`` of a batched model (from :func:`carve_batch`)."""
@@ -470,39 +481,38 @@ def _materialise(pred, f, *args):
     return jax.lax.cond(pred, f, zeros, *args)
 
 
-def _rect_indices(umin, umax, vmin, vmax, front, pad, H, W):
-    """Integer rectangles of octants from their projected corner bounds, each ``(N, ...)``;
-    ``pad`` broadcastable to them (px). Returns the flat indices of the 4 summed-area
-    corners (``y0x0, y0x1, y1x0, y1x1``) in the stacked tables, the rectangle's area in the
-    image, and whether the widened rectangle lies wholly inside the image (and in front)."""
+def _rect_bounds(umin, umax, vmin, vmax, front, pad, H, W):
+    """Integer pixel bounds of octants from their projected corner bounds, each ``(N, ...)``;
+    ``pad`` broadcastable to them (px). Pixel j covers [j - 0.5, j + 0.5), so the widened
+    interval [a, b] meets j in ``floor(a + 0.5) .. floor(b + 0.5)``. Returns unclipped
+    ``(x0, x1, y0, y1)`` (exclusive ends, kept within [-2, W + 3]); an octant reaching
+    behind the camera gets bounds beyond the whole image (never WHITE by that view, never
+    BLACK). One output per array so that each is one pass over one window."""
     lo = -2.0
-    # Pixel j covers [j - 0.5, j + 0.5): the widened interval [a, b] meets j in
-    # floor(a + 0.5) .. floor(b + 0.5).
     x0 = jnp.floor(jnp.clip(umin - pad + 0.5, lo, W + 2.0)).astype(jnp.int32)
     x1 = jnp.floor(jnp.clip(umax + pad + 0.5, lo, W + 2.0)).astype(jnp.int32) + 1
     y0 = jnp.floor(jnp.clip(vmin - pad + 0.5, lo, H + 2.0)).astype(jnp.int32)
     y1 = jnp.floor(jnp.clip(vmax + pad + 0.5, lo, H + 2.0)).astype(jnp.int32) + 1
-    inside = front & (x0 >= 0) & (y0 >= 0) & (x1 <= W) & (y1 <= H)
-    # Behind the camera: the whole image (never WHITE by this view, never BLACK).
-    x0 = jnp.where(front, jnp.clip(x0, 0, W), 0)
-    x1 = jnp.where(front, jnp.clip(x1, 0, W), W)
-    y0 = jnp.where(front, jnp.clip(y0, 0, H), 0)
-    y1 = jnp.where(front, jnp.clip(y1, 0, H), H)
-    e = (slice(None),) + (None,) * (umin.ndim - 1)
-    base = (jnp.arange(umin.shape[0], dtype=jnp.int32) * ((H + 1) * (W + 1)))[e]
-    r0 = base + y0 * (W + 1)
-    r1 = base + y1 * (W + 1)
-    return r0 + x0, r0 + x1, r1 + x0, r1 + x1, (x1 - x0) * (y1 - y0), inside
+    return (jnp.where(front, x0, -1), jnp.where(front, x1, W + 1),
+            jnp.where(front, y0, -1), jnp.where(front, y1, H + 1))
 
 
-def _rect_colour(rects, sat_flat):
-    """Colour (``(...)`` int8) and per-view hand-pixel sums (``(N, ...)``) from
-    :func:`_rect_indices`: 4 summed-area look-ups per view."""
-    i00, i01, i10, i11, area, inside = rects
+def _rect_colour(bounds, sat_flat, H, W):
+    """Colour (``(...)`` int8) and per-view hand-pixel sums (``(N, ...)``) of the
+    rectangles of :func:`_rect_bounds`: clipped to the image, 4 summed-area look-ups a
+    view; BLACK needs the unclipped rectangle inside the image."""
+    x0u, x1u, y0u, y1u = bounds
+    n = x0u.shape[0]
+    e = (slice(None),) + (None,) * (x0u.ndim - 1)
+    base = (jnp.arange(n, dtype=jnp.int32) * ((H + 1) * (W + 1)))[e]
+    x0, x1 = jnp.clip(x0u, 0, W), jnp.clip(x1u, 0, W)
+    r0 = base + jnp.clip(y0u, 0, H) * (W + 1)
+    r1 = base + jnp.clip(y1u, 0, H) * (W + 1)
     g = lambda i: sat_flat.at[i].get(mode="promise_in_bounds")
-    s = g(i11) - g(i01) - g(i10) + g(i00)
+    s = g(r1 + x1) - g(r0 + x1) - g(r1 + x0) + g(r0 + x0)
+    area = (x1u - x0u) * (y1u - y0u)
+    inside = (x0u >= 0) & (y0u >= 0) & (x1u <= W) & (y1u <= H)
     # Unrolled over views: a reduction over the (major) view axis compiles to a slow loop.
-    n = s.shape[0]
     white = functools.reduce(jnp.logical_or, [s[i] == 0 for i in range(n)])
     black = functools.reduce(jnp.logical_and, [inside[i] & (s[i] == area[i]) for i in range(n)])
     colour = jnp.where(white, WHITE, jnp.where(black, BLACK, GRAY)).astype(jnp.int8)
@@ -544,13 +554,13 @@ def _classify_children(parent_xyz, h, origin, cams, pad, sat_flat, H, W, pred):
             + r2[:, 2, None, None] * (gz[0][None] + bits[2] * h)[None] + t[:, 2, None, None]
             + jnp.sum(jnp.minimum(r2, 0.0), axis=1)[:, None, None] * h)  # (N, 8, P)
 
-    def rects(zmin, pad):
+    def bounds(zmin, pad):
         xc, yc, z = cam_axis(0), cam_axis(1), cam_axis(2)
         u, v = _distort_to_pixels(xc, yc, z, K, dist, (slice(None), None, None, None, None))
-        return _rect_indices(_window(u, jnp.minimum), _window(u, jnp.maximum), _window(v, jnp.minimum),
-                             _window(v, jnp.maximum), zmin > _NEAR, pad[:, None, :], H, W)
+        return _rect_bounds(_window(u, jnp.minimum), _window(u, jnp.maximum), _window(v, jnp.minimum),
+                            _window(v, jnp.maximum), zmin > _NEAR, pad[:, None, :], H, W)
 
-    return _rect_colour(_materialise(pred, rects, zmin, pad), sat_flat)[0]
+    return _rect_colour(_materialise(pred, bounds, zmin, pad), sat_flat, H, W)[0]
 
 
 CHUNK = 512  # parents per step of a large level
@@ -574,19 +584,21 @@ def _classify_level(parents, n_par, h, origin, cams, pad, sat_flat, H, W, pred, 
     def body(i, out):
         p = jax.lax.dynamic_slice(padded, (i * chunk,), (chunk,))
         col = _classify_children(_unpack(p), h, origin, cams, pad, sat_flat, H, W, pred)
-        return jax.lax.dynamic_update_slice(out, col, (0, i * chunk))
+        return jax.lax.dynamic_update_slice(out, col[None], (i, 0, 0))  # a contiguous block
 
-    out = jnp.full((8, n * chunk), UNUSED, jnp.int8)
+    out = jnp.full((n, 8, chunk), UNUSED, jnp.int8)
     out = jax.lax.fori_loop(0, (n_par + chunk - 1) // chunk, body, out)
-    return jnp.where(valid, out[:, :cap], jnp.int8(UNUSED))
+    return jnp.where(valid, out.transpose(1, 0, 2).reshape(8, n * chunk)[:, :cap], jnp.int8(UNUSED))
 
 
 def _pix_np(x, y, K, d):
+    """OpenCV distortion + intrinsics in NumPy; ``K (..., 3, 3)`` and ``d (5, ...)``
+    broadcast against ``x``, ``y``."""
     r2 = x * x + y * y
     radial = 1 + r2 * (d[0] + r2 * (d[1] + r2 * d[4]))
     xd = x * radial + 2 * d[2] * x * y + d[3] * (r2 + 2 * x * x)
     yd = y * radial + d[2] * (r2 + 2 * y * y) + 2 * d[3] * x * y
-    return K[0, 0] * xd + K[0, 1] * yd + K[0, 2], K[1, 1] * yd + K[1, 2]
+    return K[..., 0, 0] * xd + K[..., 0, 1] * yd + K[..., 0, 2], K[..., 1, 1] * yd + K[..., 1, 2]
 
 
 def _pads(rig_np, origin, size, base_pad, level, H, W) -> np.ndarray:
@@ -624,24 +636,22 @@ def _root_diag(rig_np, origin, size, pad, sat, H, W) -> np.ndarray:
     """Per view ``(N, 4)`` int: hand pixels; hand pixels outside the workspace's projected
     rectangle; pixels of that rectangle inside the image; workspace wholly in front."""
     K, dist, R, t = rig_np
+    n = K.shape[0]
     X = origin + size * _CHILD_BITS.astype(np.float64)
-    out = np.zeros((K.shape[0], 4), np.int64)
-    for v in range(K.shape[0]):
-        xc = X @ R[v].T + t[v]
-        z = xc[:, 2]
-        total = int(sat[v, -1, -1])
-        if z.min() <= _NEAR:
-            out[v] = (total, 0, H * W, 0)
-            continue
-        u, vv = _pix_np(xc[:, 0] / z, xc[:, 1] / z, K[v], dist[v])
-        x0 = int(np.clip(np.floor(u.min() - pad[v] + 0.5), 0, W))
-        x1 = int(np.clip(np.floor(u.max() + pad[v] + 0.5) + 1, 0, W))
-        y0 = int(np.clip(np.floor(vv.min() - pad[v] + 0.5), 0, H))
-        y1 = int(np.clip(np.floor(vv.max() + pad[v] + 0.5) + 1, 0, H))
-        S = sat[v]
-        inside = int(S[y1, x1] - S[y0, x1] - S[y1, x0] + S[y0, x0])
-        out[v] = (total, total - inside, (x1 - x0) * (y1 - y0), 1)
-    return out
+    xc = np.einsum("vij,cj->vci", R, X) + t[:, None, :]  # (N, 8, 3)
+    z = xc[..., 2]
+    front = z.min(1) > _NEAR
+    zs = np.where(z > _NEAR, z, _NEAR)
+    u, vv = _pix_np(xc[..., 0] / zs, xc[..., 1] / zs, K[:, None], dist.T[:, :, None])
+    x0 = np.clip(np.floor(u.min(1) - pad + 0.5), 0, W).astype(np.int64)
+    x1 = np.clip(np.floor(u.max(1) + pad + 0.5) + 1, 0, W).astype(np.int64)
+    y0 = np.clip(np.floor(vv.min(1) - pad + 0.5), 0, H).astype(np.int64)
+    y1 = np.clip(np.floor(vv.max(1) + pad + 0.5) + 1, 0, H).astype(np.int64)
+    i = np.arange(n)
+    total = sat[:, -1, -1].astype(np.int64)
+    inside = sat[i, y1, x1] - sat[i, y0, x1] - sat[i, y1, x0] + sat[i, y0, x0]
+    return np.stack([total, np.where(front, total - inside, 0), np.where(front, (x1 - x0) * (y1 - y0), H * W),
+                     front.astype(np.int64)], -1)
 
 
 # --------------------------------------------------------------------------- the jitted core
@@ -659,20 +669,19 @@ def _head_layout(s):
     return np.concatenate(coords), lv, tuple(int(o) for o in offs)
 
 
-def _counts(colour):
-    # One fused pass: rows WHITE, GRAY, BLACK -> returned as (BLACK, GRAY, WHITE).
-    c = jnp.sum((colour[None] == jnp.arange(3, dtype=jnp.int8)[:, None, None]).astype(jnp.int32), axis=(1, 2))
-    return c[::-1]
-
-
 def _compact(gray, xyz, cap):
     """Stable compaction of the GRAY children ``gray (8, P)`` of parents ``xyz (P, 3)`` into
     ``cap`` packed codes (Morton order kept). Returns ``(codes (cap,), count)``; count is
     the true number even when it exceeds ``cap`` (the rest are dropped and reported)."""
     g = gray.astype(jnp.int32)
-    per = jnp.sum(g, axis=0)
+    # Exclusive prefix over the 8 children, unrolled (an integer matmul is a slow loop here).
+    acc, rows = jnp.zeros_like(g[0]), []
+    for c in range(8):
+        rows.append(acc)
+        acc = acc + g[c]
+    per = acc
+    rank = jnp.stack(rows)
     start = jnp.cumsum(per) - per
-    rank = jnp.asarray(np.tril(np.ones((8, 8), np.int32), -1)) @ g  # exclusive, over children
     pos = jnp.where(gray, start[None, :] + rank, cap)
     child = _pack(2 * xyz[None, :, :] + jnp.asarray(_CHILD_BITS)[:, None, :])
     codes = jnp.zeros((cap,), jnp.int32).at[pos.reshape(-1)].set(child.reshape(-1), mode="drop")
@@ -684,7 +693,7 @@ def _carve_core(sat, K, dist, R, t, origin, pads, *, size, level, capacity, H, W
     cams = (K, dist if distorted else None, R, t)
     sat_flat = sat.reshape(-1)
     pred = origin[0] == origin[0]  # true at run time (origin is finite), unknown to XLA
-    out_par, out_col, counts = [], [], [jnp.array([0, 1, 0], jnp.int32)]
+    out_par, out_col = [], []
 
     # The head: every octant of levels 0..s-1 is split in one batch (tiny levels cost
     # their fixed per-operation overhead, not arithmetic). Because a child's rectangle
@@ -692,14 +701,17 @@ def _carve_core(sat, K, dist, R, t, origin, pads, *, size, level, capacity, H, W
     # keeping the children of GRAY octants only gives exactly the level-by-level octree.
     s = min(head, level)
     hxyz, hlv, offs = _head_layout(s)
-    h = jnp.asarray(size / 2.0 ** (hlv + 1), jnp.float32)
-    col = _classify_children(jnp.asarray(hxyz), h, origin, cams, pads[jnp.asarray(hlv) + 1].T, sat_flat, H, W, pred)
+    # Padded to a power of two: XLA CPU recovers multi-indices by division, cheap then.
+    npad = 1 << int(math.ceil(math.log2(len(hxyz))))
+    pxyz = np.concatenate([hxyz, np.zeros((npad - len(hxyz), 3), np.int32)])
+    plv = np.concatenate([hlv, np.zeros(npad - len(hlv), np.int32)])
+    h = jnp.asarray(size / 2.0 ** (plv + 1), jnp.float32)
+    col = _classify_children(jnp.asarray(pxyz), h, origin, cams, pads[jnp.asarray(plv) + 1].T, sat_flat, H, W, pred)
     parent_gray = jnp.ones((1,), bool)
     for lv in range(1, s + 1):
         c = jnp.where(parent_gray[None, :], col[:, offs[lv - 1]:offs[lv]], jnp.int8(UNUSED))  # (8, 8**(lv-1))
         out_par.append(jnp.asarray(_pack(hxyz[offs[lv - 1]:offs[lv]])))
         out_col.append(c)
-        counts.append(_counts(c))
         parent_gray = (c == GRAY).T.reshape(-1)  # level-lv octants in Morton order
     if s < level:
         xyz = jnp.asarray(hxyz[offs[s - 1]:offs[s]])
@@ -711,11 +723,10 @@ def _carve_core(sat, K, dist, R, t, origin, pads, *, size, level, capacity, H, W
                                  sat_flat, H, W, pred)
         out_par.append(parents)
         out_col.append(colour)
-        counts.append(_counts(colour))
         if lv < level:
             parents, n_par = _compact(colour == GRAY, _unpack(parents), capacity[lv])
             n_par = jnp.minimum(n_par, capacity[lv])
-    return VoxelModel(tuple(out_par), tuple(out_col), jnp.stack(counts), origin, size=size,
+    return VoxelModel(tuple(out_par), tuple(out_col), origin, size=size,
                       level=level, capacity=tuple(capacity))
 
 

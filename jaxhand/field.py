@@ -212,7 +212,7 @@ def _field_core(vm: VoxelModel, *, F, C, Wo, Wi, max_dist, max_inside):
 
 def _field_any(vm, **kw):
     core = functools.partial(_field_core, **kw)
-    if vm.counts.ndim == 3:  # frames one after the other: keeps each frame's passes unfused
+    if vm.batch_shape:  # frames one after the other: keeps each frame's passes unfused
         return jax.lax.map(core, vm)
     return core(vm)
 
@@ -257,7 +257,7 @@ def build_field(vm: VoxelModel, *, level: int | None = None, crop: int | None = 
         raise CarveError(f"build_field: crop must be >= 8 cells, got {crop}")
     kw = dict(F=F, C=C, Wo=int(math.ceil(max_dist / cell + 0.5)), Wi=int(math.ceil(max_inside / cell + 0.5)),
               max_dist=float(max_dist), max_inside=float(max_inside))
-    if _is_traced(vm.counts) or _is_traced(vm.origin):
+    if _is_traced(vm.origin):
         return _field_any(vm, **kw)
     field = _field_jit(vm, **kw)
     if np.any(np.asarray(field.truncated)):
