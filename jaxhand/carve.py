@@ -732,6 +732,29 @@ def _carve_core(sat, K, dist, R, t, origin, pads, *, size, level, capacity, H, W
 
 HEAD_LEVELS = 4
 
+# XLA CPU options for these cores (measured on the 2-core target: level 8 carve 5.4 -> 3.5 ms):
+# the classic loop emitters vectorise the corner-grid windows better than the new fusion
+# emitters here; min/max need no NaN propagation (every value is finite); 512-bit vectors.
+_CPU_OPTIONS = {"xla_cpu_use_fusion_emitters": False, "xla_cpu_enable_fast_min_max": True,
+                "xla_cpu_prefer_vector_width": 512}
+
+
+@functools.lru_cache(maxsize=1)
+def _compiler_options() -> dict | None:
+    """The CPU options when this jaxlib accepts them (checked once on a tiny function)."""
+    if jax.default_backend() != "cpu":
+        return None
+    try:
+        jax.jit(lambda x: jnp.minimum(x, 1.0), compiler_options=_CPU_OPTIONS)(jnp.zeros(8)).block_until_ready()
+        return dict(_CPU_OPTIONS)
+    except Exception:  # an unknown option on another jaxlib: plain compilation
+        return None
+
+
+def _jit(f):
+    opts = _compiler_options()
+    return jax.jit(f, compiler_options=opts) if opts else jax.jit(f)
+
 
 @functools.lru_cache(maxsize=64)
 def _core_fn(size, level, capacity, H, W, batched, distorted):
@@ -739,7 +762,7 @@ def _core_fn(size, level, capacity, H, W, batched, distorted):
                           distorted=distorted)
     if batched:
         f = jax.vmap(f, in_axes=(0, None, None, None, None, None, None))
-    return jax.jit(f)
+    return _jit(f)
 
 
 # --------------------------------------------------------------------------- the public API
@@ -910,8 +933,9 @@ def _dense_core(sat, K, dist, R, t, origin, pads, *, size, level, H, W, chunk, d
 
 @functools.lru_cache(maxsize=16)
 def _dense_fn(size, level, H, W, chunk, distorted):
-    return jax.jit(functools.partial(_dense_core, size=size, level=level, H=H, W=W, chunk=chunk,
-                                     distorted=distorted))
+    # The same compiler options as the octree: the two must round identically.
+    return _jit(functools.partial(_dense_core, size=size, level=level, H=H, W=W, chunk=chunk,
+                                  distorted=distorted))
 
 
 def carve_dense(masks, cameras: Sequence[Camera], *, level: int = 7, center=(0.0, 0.0, 0.0),
