@@ -73,14 +73,21 @@ class LMSettings:
     ``w_out`` outside distance per vertex (mm), ``w_limit`` joint-limit violation (per
     degree), ``w_cover`` coverage: every silhouette contour sample should have a projected
     hand vertex near it (mm at the workspace, robustly capped at ``cover_cap_mm``), ``w_prior`` a weak pull toward the start pose
-    (per degree). ``max_steps`` caps LM iterations (static); ``rtol``/``atol`` stop it.
+    (per degree), ``w_couple`` the DIP ≈ ⅔ PIP coupling (per degree). ``max_steps`` caps LM iterations (static); ``rtol``/``atol`` stop it.
+    ``starts``: curl fractions of the start hypotheses (objective ``full``): every digit's
+    flexion DOFs moved that fraction toward their upper limit; all are solved in one batch
+    for ``start_steps`` steps, each digit keeps the hypothesis that explains its own data
+    best, and the combination is polished for ``max_steps``. One entry = a single start.
     """
 
     objective: str = "full"
     w_out: float = 1.0
     w_limit: float = 3.0
     w_cover: float = 0.3
-    w_prior: float = 0.02
+    w_prior: float = 0.05
+    w_couple: float = 0.3
+    starts: tuple = (0.0, 0.25, 0.5, 0.75)
+    start_steps: int = 12
     cover_cap_mm: float = 12.0
     max_steps: int = 30
     rtol: float = 1e-4
@@ -99,7 +106,8 @@ class FitResult(eqx.Module):
 
     ``pose`` (31,) radians/mm; ``trace_pose`` (T, 31), ``trace_cost`` (T,),
     ``trace_inside`` (T,) per iteration (row 0 is the start; rows past ``iterations`` repeat
-    the final state); ``iterations``; ``inside_rate`` final fraction of vertices inside;
+    the final state; for ``lm`` with several start hypotheses the rows of the best
+    hypothesis come first, then the polish's); ``iterations``; ``inside_rate`` final fraction of vertices inside;
     ``ok`` whether the method ended cleanly (no NaN, converged or at the cap);
     ``status`` a short text ("converged", "max_iter", "nan", ...); ``method``;
     ``time_ms`` per stage (set by the caller that measures).

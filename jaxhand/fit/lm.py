@@ -8,8 +8,10 @@ Residual groups (``LMSettings``; ``objective="paper"`` keeps only the first):
 * limits: ``w_limit * (relu(θ - hi) + relu(lo - θ))`` per finger DOF, in degrees;
 * coverage: for samples of the voxel model's surface, the (robust, capped) distance to
   the nearest hand vertex: the hull must be explained, so fingers cannot hide inside it;
-* prior: ``w_prior * (θ - θ_start)`` in degrees, a weak pull that fixes the directions the
-  silhouettes leave undetermined.
+* prior: ``w_prior * (θ - θ_start) * 90° / range`` in degrees, a weak pull that fixes the directions the
+  silhouettes leave undetermined;
+* coupling: ``w_couple * (θ_DIP - ⅔ θ_PIP)`` in degrees per finger, the DIP-PIP coupling of
+  real fingers, which removes the "bent at the wrong joint" minima a hull allows.
 
 The solve runs optimistix's LM one ``step`` at a time inside a jitted ``lax.scan`` with a
 static step cap, so the per-iteration trace (cost, inside rate, pose) comes out with the
@@ -29,7 +31,7 @@ import numpy as np
 import optimistix as optx
 
 from ..field import Field, field_inside
-from ..hand import HandModel, skin
+from ..hand import DOF_INDEX, FINGERS, HandModel, skin
 from ..errors import FitError
 from .common import FitResult, LMSettings, check_pose, free_dofs, outside_distance
 
@@ -38,6 +40,8 @@ __all__ = ["fit_lm", "residuals", "Coverage", "make_coverage", "contour_samples"
 #: Silhouette contour samples per view in the coverage term (static).
 N_CONTOUR = 96
 _DEG = 180.0 / math.pi
+_PIP = tuple(DOF_INDEX[f"{f}_pip_flex"] for f in FINGERS)
+_DIP = tuple(DOF_INDEX[f"{f}_dip_flex"] for f in FINGERS)
 
 
 class Coverage(eqx.Module):
@@ -83,21 +87,41 @@ def empty_coverage(n_views: int = 1) -> Coverage:
                     z((n_views, 3)).at[:, 2].set(1000.0), z((n_views, N_CONTOUR, 2)), jnp.ones(n_views))
 
 
-def _coverage_residuals(cov: Coverage, v, cap):
-    """Per contour sample: distance (mm) to the nearest projected vertex, robustly capped.
-    The nearest vertex is chosen without gradient (an ICP-style assignment), so the
-    Jacobian only flows through the assigned vertices."""
+def _project_views(cov: Coverage, v):
     from ..camera import Camera, project
 
-    def one(K, d, R, t, pts, s):
-        uv, _ = project(Camera(K, d, R, t), v)
-        d2 = jnp.sum((jax.lax.stop_gradient(pts)[:, None, :] - jax.lax.stop_gradient(uv)[None]) ** 2, -1)
-        j = jnp.argmin(d2, axis=1)
-        e = uv[j] - pts
+    return jax.vmap(lambda K, d, R, t: project(Camera(K, d, R, t), v)[0])(cov.K, cov.dist, cov.R, cov.t)
+
+
+#: Every ``_ASSIGN_STRIDE``-th vertex is a candidate for a contour sample's nearest vertex
+#: (neighbouring vertices are a few mm apart, well under the coverage cap).
+_ASSIGN_STRIDE = 2
+
+
+def assign_contours(cov: Coverage, v):
+    """Nearest projected vertex (N, N_CONTOUR) int32 of every contour sample, among every
+    ``_ASSIGN_STRIDE``-th vertex."""
+    uv = _project_views(cov, v[::_ASSIGN_STRIDE])  # (N, V', 2)
+    # |p - q|^2 = |p|^2 - 2 p.q + |q|^2 : a matrix product instead of a (K, V, 2) tensor.
+    pq = jnp.einsum("nkc,nvc->nkv", cov.points, uv)
+    d2 = jnp.sum(uv * uv, -1)[:, None, :] - 2.0 * pq
+    return (jnp.argmin(d2, axis=-1) * _ASSIGN_STRIDE).astype(jnp.int32)
+
+
+def _coverage_residuals(cov: Coverage, v, assign, cap):
+    """Per contour sample: distance (mm at the workspace) to its assigned projected vertex,
+    robustly capped (``cap * tanh(r / cap)``). The assignment (nearest vertex) is made
+    without gradient at every evaluation (so the cost is exact), and the Jacobian flows
+    only through the assigned vertices."""
+    from ..camera import Camera, project
+
+    def one(K, d, R, t, pts, s, j):
+        uv, _ = project(Camera(K, d, R, t), v[j])
+        e = uv - pts
         r = jnp.sqrt(jnp.sum(e * e, -1) + 1e-6) * s
         return cap * jnp.tanh(r / cap)
 
-    return jax.vmap(one)(cov.K, cov.dist, cov.R, cov.t, cov.points, cov.mm_per_px).reshape(-1)
+    return jax.vmap(one)(cov.K, cov.dist, cov.R, cov.t, cov.points, cov.mm_per_px, assign).reshape(-1)
 
 
 class _Args(eqx.Module):
@@ -106,7 +130,8 @@ class _Args(eqx.Module):
     base: jnp.ndarray  # (31,) pose the free DOFs are written into
     prior: jnp.ndarray  # (31,) start pose for the prior
     cover: Coverage
-    w: jnp.ndarray  # (4,) weights: out, limit, cover, prior
+    assign: jnp.ndarray  # (N, N_CONTOUR) nearest vertex of each contour sample
+    w: jnp.ndarray  # (5,) weights: out, limit, cover, prior, couple
     cap: jnp.ndarray  # coverage cap (mm)
 
 
@@ -123,34 +148,42 @@ def residuals(x, args: _Args, *, free, objective):
         lo, hi = args.model.lower[6:], args.model.upper[6:]
         th = pose[6:]
         r.append(args.w[1] * _DEG * (jax.nn.relu(th - hi) + jax.nn.relu(lo - th)))
-        r.append(args.w[2] * _coverage_residuals(args.cover, v, args.cap))
-        r.append(args.w[3] * _DEG * (pose[6:] - args.prior[6:]))
+        assign = assign_contours(args.cover, jax.lax.stop_gradient(v))
+        r.append(args.w[2] * _coverage_residuals(args.cover, v, assign, args.cap))
+        # Scaled by 90 deg / range: small-range DOFs (the index/middle CM flexion) stay
+        # near the start unless the data insist; they would otherwise trade with the MP.
+        rng_deg = _DEG * (args.model.upper[6:] - args.model.lower[6:])
+        r.append(args.w[3] * _DEG * (pose[6:] - args.prior[6:]) * (90.0 / rng_deg))
+        # DIP-PIP coupling of real fingers (DIP ~ 2/3 PIP): a soft anatomical prior.
+        pip = pose[jnp.asarray(_PIP)]
+        dip = pose[jnp.asarray(_DIP)]
+        r.append(args.w[4] * _DEG * (dip - (2.0 / 3.0) * pip))
     return jnp.concatenate(r)
 
 
-@functools.partial(jax.jit, static_argnames=("settings",))
-def _lm_core(model, field, pose0, cover, settings: LMSettings):
+def _solve(model, field, pose0, prior, cover, settings: LMSettings, max_steps: int):
+    """LM from ``pose0`` for at most ``max_steps`` steps. Returns (pose, trace pose/cost/inside (max_steps + 1 rows), iterations, done)."""
     free = free_dofs(settings.freeze_wrist)
-    w = jnp.array([settings.w_out, settings.w_limit, settings.w_cover, settings.w_prior], jnp.float32)
-    args = _Args(model, field, pose0, pose0, cover, w, jnp.asarray(settings.cover_cap_mm, jnp.float32))
+    w = jnp.array([settings.w_out, settings.w_limit, settings.w_cover, settings.w_prior,
+                   settings.w_couple], jnp.float32)
+    full = settings.objective == "full"
+    cap = jnp.asarray(settings.cover_cap_mm, jnp.float32)
+    n_views, n_pts = cover.points.shape[:2]
+    no_assign = jnp.zeros((n_views, n_pts), jnp.int32)
 
     def fn(x, a):
         return residuals(x, a, free=free, objective=settings.objective), None
 
+    def make_args(x):
+        return _Args(model, field, pose0, prior, cover, no_assign, w, cap)
+
     solver = optx.LevenbergMarquardt(rtol=settings.rtol, atol=settings.atol,
                                      linear_solver=lx.Normal(lx.Cholesky()))
-    x0 = pose0[jnp.asarray(free)]
-    f_struct = jax.eval_shape(lambda: fn(x0, args)[0])
     tags = frozenset()
-    state0 = solver.init(fn, x0, args, {}, f_struct, None, tags)
-
-    def cost_rate(x):
-        pose = _pose_of(x, args, free)
-        v = skin(model, pose)
-        d = outside_distance(field, v)
-        r = residuals(x, args, free=free, objective=settings.objective)
-        return 0.5 * jnp.sum(r * r), jnp.mean(field_inside(field, v).astype(jnp.float32))
-
+    x0 = pose0[jnp.asarray(free)]
+    args0 = make_args(x0)
+    f_struct = jax.eval_shape(lambda: fn(x0, args0)[0])
+    state0 = solver.init(fn, x0, args0, {}, f_struct, None, tags)
     # The solver state holds closures (linear operators) next to arrays: carry the arrays
     # through the scan and close over the rest, which no step changes.
     dyn0, static = eqx.partition(state0, eqx.is_array)
@@ -158,22 +191,81 @@ def _lm_core(model, field, pose0, cover, settings: LMSettings):
     def body(carry, _):
         x, dyn, done, it = carry
         state = eqx.combine(dyn, static)
-        c, rate = cost_rate(x)
+        args = make_args(x)
+        pose = _pose_of(x, args, free)
+        rate = jnp.mean(field_inside(field, skin(model, pose)).astype(jnp.float32))
+        cost = 0.5 * jnp.sum(fn(x, args)[0] ** 2)
         x2, state2, _ = solver.step(fn, x, args, {}, state, tags)
-        term, result = solver.terminate(fn, x2, args, {}, state2, tags)
+        term, _ = solver.terminate(fn, x2, args, {}, state2, tags)
         bad = ~jnp.all(jnp.isfinite(x2))
         dyn2, _ = eqx.partition(state2, eqx.is_array)
         x_next = jnp.where(done, x, x2)
         dyn_next = jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), dyn, dyn2)
         it_next = it + jnp.where(done, 0, 1)
-        done_next = done | term | bad
-        return (x_next, dyn_next, done_next, it_next), (_pose_of(x, args, free), c, rate)
+        return (x_next, dyn_next, done | term | bad, it_next), (pose, cost, rate)
 
     (x, _, done, it), (tp, tc, tr) = jax.lax.scan(
-        body, (x0, dyn0, jnp.array(False), jnp.array(0)), None, length=settings.max_steps + 1)
-    pose = tp[-1]
+        body, (x0, dyn0, jnp.array(False), jnp.array(0)), None, length=max_steps + 1)
+    return tp[-1], tp, tc, tr, jnp.minimum(it, max_steps), done
+
+
+def _digit_costs(model, field, pose, cover, settings):
+    """Per digit (thumb, index, middle, ring, little) data cost of ``pose``: squared
+    outside distances of the digit's vertices plus squared coverage residuals of the
+    contour samples whose nearest vertex is on that digit."""
+    v = skin(model, pose)
+    part = jnp.asarray(model.part)
+    d = settings.w_out * outside_distance(field, v)
+    c_out = jax.ops.segment_sum(d * d, part, num_segments=6)
+    assign = assign_contours(cover, v)
+    rc = (settings.w_cover * _coverage_residuals(cover, v, assign, settings.cover_cap_mm)) ** 2
+    pc = part[assign]
+    c_cov = jax.ops.segment_sum(rc.reshape(-1), pc.reshape(-1), num_segments=6)
+    return (c_out + c_cov)[1:]
+
+
+_DIGIT_DOFS = (tuple(range(6, 11)),) + tuple(tuple(range(11 + 5 * k, 16 + 5 * k)) for k in range(4))
+
+
+def _curl_start(model, pose0, c):
+    """``pose0`` with every flexion DOF moved a fraction ``c`` toward its upper limit."""
+    flex = jnp.asarray([DOF_INDEX[n] for n in _FLEX_NAMES])
+    hi = model.upper[flex]
+    return pose0.at[flex].set(jnp.clip(pose0[flex] + c * hi, model.lower[flex], hi))
+
+
+_FLEX_NAMES = tuple([f"{f}_{j}" for f in FINGERS for j in ("mp_flex", "pip_flex", "dip_flex")]
+                    + ["thumb_cm_abd", "thumb_mp_flex", "thumb_ip_flex"])
+
+
+@functools.partial(jax.jit, static_argnames=("settings",))
+def _lm_core(model, field, pose0, cover, settings: LMSettings):
+    curls = tuple(settings.starts) if settings.objective == "full" else (0.0,)
+    if len(curls) == 1:
+        start = _curl_start(model, pose0, curls[0]) if curls[0] else pose0
+        pose, tp, tc, tr, it, done = _solve(model, field, start, pose0, cover, settings, settings.max_steps)
+    else:
+        # Hypotheses: every digit curled by each fraction, solved in one batch; then per
+        # digit the hypothesis that explains that digit's data best, and a final polish.
+        starts = jnp.stack([_curl_start(model, pose0, c) for c in curls])
+        hs = settings.start_steps
+        hp, htp, htc, htr, hit, _ = jax.vmap(
+            lambda s0: _solve(model, field, s0, pose0, cover, settings, hs))(starts)
+        costs = jax.vmap(lambda p: _digit_costs(model, field, p, cover, settings))(hp)  # (K, 5)
+        best_total = jnp.argmin(htc[:, -1])
+        combined = hp[best_total]
+        pick = jnp.argmin(costs, axis=0)  # (5,)
+        for k, dofs in enumerate(_DIGIT_DOFS):
+            idx = jnp.asarray(dofs)
+            combined = combined.at[idx].set(hp[pick[k]][idx])
+        pose, tp2, tc2, tr2, it2, done = _solve(model, field, combined, pose0, cover, settings,
+                                                settings.max_steps)
+        tp = jnp.concatenate([htp[best_total], tp2])
+        tc = jnp.concatenate([htc[best_total], tc2])
+        tr = jnp.concatenate([htr[best_total], tr2])
+        it = hit[best_total] + it2
     ok = jnp.all(jnp.isfinite(pose)) & jnp.all(jnp.isfinite(tc))
-    return pose, tp, tc, tr, jnp.minimum(it, settings.max_steps), done, ok
+    return pose, tp, tc, tr, it, done, ok
 
 
 def fit_lm(model: HandModel, field: Field, init_pose, settings: LMSettings = LMSettings(), *,
