@@ -334,19 +334,44 @@ def _direction(field, pts, grad, inside):
     return jnp.where(inside[..., None], 0.0, d)
 
 
-def field_distance(field: Field, pts, *, signed: bool = False) -> jax.Array:
-    """Distance (mm) of points ``(..., 3)`` to the voxel model, trilinear in the cell-centre
-    values: 0 inside (``signed``: negative inside, down to ``-max_inside``), positive
-    outside, clamped at ``max_dist``. Differentiable in ``pts`` almost everywhere."""
-    pts = _check_field(field, pts, "field_distance")
+@functools.partial(jax.jit, static_argnames=("signed",))
+def _distance_jit(field, pts, signed):
     val, _ = _trilinear(field, pts)
     return val if signed else jnp.maximum(val, 0.0)
 
 
+@jax.jit
+def _inside_jit(field, pts):
+    return _inside(field, pts)
+
+
+@jax.jit
+def _direction_jit(field, pts):
+    _, grad = _trilinear(field, pts)
+    return _direction(field, pts, grad, _inside(field, pts))
+
+
+@functools.partial(jax.jit, static_argnames=("signed",))
+def _sample_jit(field, pts, signed):
+    val, grad = _trilinear(field, pts)
+    inside = _inside(field, pts)
+    return (val if signed else jnp.maximum(val, 0.0)), _direction(field, pts, grad, inside), inside
+
+
+# The public samplers are jitted (a few fused kernels when called eagerly; inlined when
+# called inside the caller's jit).
+
+
+def field_distance(field: Field, pts, *, signed: bool = False) -> jax.Array:
+    """Distance (mm) of points ``(..., 3)`` to the voxel model, trilinear in the cell-centre
+    values: 0 inside (``signed``: negative inside, down to ``-max_inside``), positive
+    outside, clamped at ``max_dist``. Differentiable in ``pts`` almost everywhere."""
+    return _distance_jit(field, _check_field(field, pts, "field_distance"), bool(signed))
+
+
 def field_inside(field: Field, pts) -> jax.Array:
     """Whether each point ``(..., 3)`` lies in an occupied cell of the field (bool)."""
-    pts = _check_field(field, pts, "field_inside")
-    return _inside(field, pts)
+    return _inside_jit(field, _check_field(field, pts, "field_inside"))
 
 
 def field_direction(field: Field, pts) -> jax.Array:
@@ -354,15 +379,10 @@ def field_direction(field: Field, pts) -> jax.Array:
     attraction force): minus the normalised gradient of the distance; zero for points
     inside (:func:`field_inside`); toward the model's centroid where the distance is flat
     (beyond ``max_dist``)."""
-    pts = _check_field(field, pts, "field_direction")
-    _, grad = _trilinear(field, pts)
-    return _direction(field, pts, grad, _inside(field, pts))
+    return _direction_jit(field, _check_field(field, pts, "field_direction"))
 
 
 def field_sample(field: Field, pts, *, signed: bool = False):
     """``(distance (...), direction (..., 3), inside (...))`` in one pass (8 + 1 look-ups
     a point); the same values as the three functions."""
-    pts = _check_field(field, pts, "field_sample")
-    val, grad = _trilinear(field, pts)
-    inside = _inside(field, pts)
-    return (val if signed else jnp.maximum(val, 0.0)), _direction(field, pts, grad, inside), inside
+    return _sample_jit(field, _check_field(field, pts, "field_sample"), bool(signed))

@@ -352,10 +352,12 @@ def test_malformed_inputs():
         C.carve(masks, cams, size=-1.0)
 
 
-def test_small_capacity_overflows_loudly():
-    cams, masks, _ = small_masks(SIM[0] if SIM else "open")
-    with pytest.raises(CarveError, match=r"overflow at level 5 .*capacity 64"):
-        C.carve(masks, cams, level=6, capacity=64)
+def test_capacity_forms():
+    assert C.default_capacity(7) == (1, 8, 64, 512, 512, 832, 3136)
+    assert C._resolve_capacity(64, 6, 512.0) == (1, 8, 64, 512, 512, 64)
+    assert C._resolve_capacity((1, 8, 64, 100, 200, 300), 6, 512.0) == (1, 8, 64, 100, 200, 300)
+    with pytest.raises(CarveError, match="root"):
+        C._resolve_capacity((2, 8, 64, 100, 200, 300), 6, 512.0)
 
 
 # --------------------------------------------------------------------------- compile once, batch
@@ -392,14 +394,14 @@ def test_batch_equals_frames():
 
 def test_model_accessors_and_mesh():
     cams, masks, _ = small_masks(SIM[0] if SIM else "open")
-    vm = C.carve(masks, cams, level=6, center=(0.0, 0.0, 10.0), size=384.0)
-    assert vm.voxel_size == pytest.approx(6.0)
+    vm = C.carve(masks, cams, level=6, center=(0.0, 0.0, 10.0))  # the origin is traced: no recompile
+    assert vm.voxel_size == pytest.approx(8.0)
     occ = vm.occupancy()
     c = vm.centers()
     assert c.shape == (occ.sum(), 3)
-    np.testing.assert_allclose(c[0], np.asarray(vm.origin) + (np.argwhere(occ)[0] + 0.5) * 6.0, atol=1e-4)
+    np.testing.assert_allclose(c[0], np.asarray(vm.origin) + (np.argwhere(occ)[0] + 0.5) * 8.0, atol=1e-4)
     lo, hi = vm.bounds()
-    assert np.all(lo >= -192.0) and np.all(hi <= 192.0 + 10.0)
+    assert np.all(lo >= -256.0) and np.all(hi <= 256.0 + 10.0)
     rows = vm.count_table()
     assert [r["level"] for r in rows] == list(range(7))
     assert rows[0]["gray"] == 1
@@ -409,7 +411,7 @@ def test_model_accessors_and_mesh():
         assert sum(rows[lv][k] for k in ("black", "gray", "white")) == len(col)
     mesh = vm.to_trimesh()
     assert mesh.is_watertight
-    assert mesh.volume == pytest.approx(occ.sum() * 6.0 ** 3, rel=1e-6)
+    assert mesh.volume == pytest.approx(occ.sum() * 8.0 ** 3, rel=1e-6)
 
 
 def test_numpy_carve_agrees():
