@@ -458,8 +458,8 @@ def _rig(cams) -> _Rig:
 
 
 def _distort_to_pixels(xc, yc, z, K, dist, e):
-    zs = jnp.where(z > _NEAR, z, _NEAR)
-    x, y = xc / zs, yc / zs
+    iz = 1.0 / jnp.where(z > _NEAR, z, _NEAR)  # one division a corner, not two
+    x, y = xc * iz, yc * iz
     if dist is None:  # no camera of the rig is distorted (a static choice)
         return K[:, 0, 0][e] * x + K[:, 0, 1][e] * y + K[:, 0, 2][e], K[:, 1, 1][e] * y + K[:, 1, 2][e]
     k1, k2, p1, p2, k3 = (dist[:, i][e] for i in range(5))
@@ -730,7 +730,7 @@ def _carve_core(sat, K, dist, R, t, origin, pads, *, size, level, capacity, H, W
                       level=level, capacity=tuple(capacity))
 
 
-HEAD_LEVELS = 4
+HEAD_LEVELS = 3
 
 # XLA CPU options for these cores (measured on the 2-core target: level 8 carve 5.4 -> 3.5 ms):
 # the classic loop emitters vectorise the corner-grid windows better than the new fusion
