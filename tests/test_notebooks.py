@@ -1,0 +1,69 @@
+"""The research notebooks run top to bottom from a fresh kernel at their small defaults
+(any cell error fails), and are stored without outputs.
+
+The kernels share a persistent JAX compilation cache with each other and with
+tests/test_sweep.py (same folder under pytest's base temp), so the programs they have in
+common compile once per test session.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+nbformat = pytest.importorskip("nbformat")
+nbclient = pytest.importorskip("nbclient")
+
+ROOT = Path(__file__).resolve().parent.parent
+NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
+
+
+def test_notebooks_present_and_stored_without_outputs():
+    names = [p.stem for p in NOTEBOOKS]
+    for want in ("01_paper_reproduction", "02_paper_vs_lm", "03_octree_levels"):
+        assert want in names
+    for p in NOTEBOOKS:
+        nb = nbformat.read(p, as_version=4)
+        code = [c for c in nb.cells if c.cell_type == "code"]
+        assert not any(c.get("outputs") or c.get("execution_count") for c in code), f"{p.name} has outputs"
+        # The first code cell holds the parameters (small defaults, FULL for a full study).
+        assert "parameters" in code[0].metadata.get("tags", []) and "FULL = False" in code[0].source, p.name
+
+
+def _execute(path: Path, workdir: Path):
+    """Run a notebook in a fresh kernel; ``None`` or the error text."""
+    nb = nbformat.read(path, as_version=4)
+    client = nbclient.NotebookClient(nb, timeout=240, kernel_name="python3",
+                                     resources={"metadata": {"path": str(workdir)}})
+    try:
+        client.execute()
+    except Exception as e:  # CellExecutionError names the cell and shows its traceback
+        return f"{path.name}: {type(e).__name__}: {e}"
+    errors = [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])
+              if o.get("output_type") == "error"]
+    return f"{path.name}: error outputs {errors}" if errors else None
+
+
+def test_notebooks_execute(tmp_path, tmp_path_factory, monkeypatch):
+    """Every notebook, each in a fresh kernel. The first one runs alone and fills the
+    compilation cache; the others then run side by side (their programs mostly hit it)."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    cache = tmp_path_factory.getbasetemp() / "jaxhand-jax-cache"
+    cache.mkdir(exist_ok=True)
+    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(cache))
+    monkeypatch.setenv("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.3")
+    monkeypatch.setenv("JAX_PLATFORMS", "cpu")
+    monkeypatch.setenv("PYTHONPATH", str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    monkeypatch.setenv("MPLBACKEND", "Agg")
+    dirs = {p: tmp_path / p.stem for p in NOTEBOOKS}
+    for d in dirs.values():
+        d.mkdir()
+    first, rest = NOTEBOOKS[0], NOTEBOOKS[1:]
+    errors = [_execute(first, dirs[first])]
+    with ThreadPoolExecutor(2) as ex:
+        errors += list(ex.map(lambda p: _execute(p, dirs[p]), rest))
+    errors = [e for e in errors if e]
+    assert not errors, "\n\n".join(errors)
