@@ -324,6 +324,16 @@ def test_workspace_that_misses_the_hand_is_reported():
         C.carve(masks, cams, level=6, center=(150.0, 0.0, 0.0), size=128.0)
     with pytest.raises(CarveError, match="behind"):
         C.carve(masks, cams, level=6, size=1500.0)
+    # A camera looking 60 degrees away from the workspace sees none of it.
+    from jaxhand.camera import look_at
+
+    R, t = look_at((0.0, -600.0, 0.0), (600.0 * np.sin(np.radians(60)), -600.0 + 600.0 * np.cos(np.radians(60)), 0.0),
+                   (0.0, 0.0, 1.0))
+    away = make_camera(cams[0].K, R, t, name="away", width=W_, height=H_)
+    m2 = masks.copy()
+    m2[0] = 0
+    with pytest.raises(CarveError, match="'away' does not see the workspace"):
+        C.carve(m2, [away] + list(cams[1:]), level=6, size=128.0, allow_empty=True)
     # Silhouettes that agree on no volume: view 0 shows the hand shifted far to one side.
     bad = masks.copy()
     bad[0] = 0
