@@ -8,6 +8,13 @@ from .errors import (CameraError, CaptureError, CarveError, ConfigError, FitErro
 from .camera import Camera, project, rig, paper_rig, ring_rig, make_camera, look_at
 from .hand import (DOF_NAMES, N_DOF, TIP_NAMES, HandModel, HandShape, default_hand, build_hand,
                    skin, fingertips, joint_positions, joint_limits, export_mesh)
+from .io import Capture, read_capture, write_capture, pose_to_dict, pose_from_dict
+from .silhouette import SilhouetteConfig, extract_masks, validate_mask, open_footage
+from .sim import render_silhouettes, render_color, named_pose, random_poses, base_pose
+from .carve import VoxelModel, carve, carve_batch, carve_dense
+from .field import Field, build_field, field_distance, field_inside, field_direction
+from .fit import (FitResult, FitSettings, LMSettings, PaperSettings, fit_frame, fit_lm,
+                  fit_paper, literal_torque, pose_errors)
 
 __version__ = "0.1.0"
 
@@ -17,4 +24,11 @@ __all__ = [
     "Camera", "project", "rig", "paper_rig", "ring_rig", "make_camera", "look_at",
     "DOF_NAMES", "N_DOF", "TIP_NAMES", "HandModel", "HandShape", "default_hand", "build_hand",
     "skin", "fingertips", "joint_positions", "joint_limits", "export_mesh",
+    "Capture", "read_capture", "write_capture", "pose_to_dict", "pose_from_dict",
+    "SilhouetteConfig", "extract_masks", "validate_mask", "open_footage",
+    "render_silhouettes", "render_color", "named_pose", "random_poses", "base_pose",
+    "VoxelModel", "carve", "carve_batch", "carve_dense",
+    "Field", "build_field", "field_distance", "field_inside", "field_direction",
+    "FitResult", "FitSettings", "LMSettings", "PaperSettings", "fit_frame", "fit_lm",
+    "fit_paper", "literal_torque", "pose_errors",
 ]
