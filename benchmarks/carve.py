@@ -29,8 +29,11 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from jaxhand import carve as C  # noqa: E402
-from jaxhand import field as Fd  # noqa: E402
+import importlib  # noqa: E402
+
+# The module, not the function jaxhand.carve that the package re-exports under that name.
+C = importlib.import_module("jaxhand.carve")
+Fd = importlib.import_module("jaxhand.field")
 from jaxhand.camera import rig  # noqa: E402
 
 TARGETS_MS = {7: 2.0, 8: 5.0}

@@ -18,7 +18,10 @@ sys.path.insert(0, os.path.dirname(__file__))  # test_field.py imports the scene
 
 import jax  # noqa: E402
 
-from jaxhand import carve as C  # noqa: E402
+import importlib  # noqa: E402
+
+# The module, not the function jaxhand.carve that the package re-exports under that name.
+C = importlib.import_module("jaxhand.carve")
 from jaxhand.camera import make_camera, rig  # noqa: E402
 from jaxhand.errors import CarveError, SilhouetteError  # noqa: E402
 

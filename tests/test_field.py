@@ -16,8 +16,11 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 from scipy import ndimage  # noqa: E402
 
-from jaxhand import carve as C  # noqa: E402
-from jaxhand import field as Fd  # noqa: E402
+import importlib  # noqa: E402
+
+# The module, not the function jaxhand.carve that the package re-exports under that name.
+C = importlib.import_module("jaxhand.carve")
+Fd = importlib.import_module("jaxhand.field")
 from jaxhand.errors import CarveError  # noqa: E402
 from test_carve import SIM, small_masks  # noqa: E402
 
