@@ -563,7 +563,7 @@ def _classify_children(parent_xyz, h, origin, cams, pad, sat_flat, H, W, pred):
     return _rect_colour(_materialise(pred, bounds, zmin, pad), sat_flat, H, W)[0]
 
 
-CHUNK = 512  # parents per step of a large level
+CHUNK = 256  # parents per step of a large level (256 measured best at levels 7 and 8)
 
 
 def _classify_level(parents, n_par, h, origin, cams, pad, sat_flat, H, W, pred, chunk=None):
@@ -845,6 +845,8 @@ def _check_empty(sat, cameras, allow_empty):
     if allow_empty:
         return
     totals = sat[..., -1, -1]
+    if totals.all():
+        return
     empty = np.argwhere(totals == 0)
     if len(empty):
         e = empty[0]
