@@ -26,7 +26,7 @@ from .hand.model import matrix_to_rotvec
 
 __all__ = ["render_silhouettes", "render_color", "project_mesh", "base_pose", "named_pose",
            "POSE_NAMES", "random_poses", "degrade", "Degradation", "simulate_capture",
-           "default_scene", "rasterize"]
+           "default_scene", "rasterize", "sequence_poses", "simulate_sequence"]
 
 # ----------------------------------------------------------------------------------
 # poses
@@ -385,6 +385,46 @@ def make_truth(model: HandModel, pose) -> dict:
             "fingertips_mm": {n: [round(float(x), 4) for x in tips[i]] for i, n in enumerate(TIP_NAMES)}}
 
 
+def sequence_poses(n_frames: int, *, seed: int = 0, keys=("flat", "fist", "flat", "pinch", "spread"),
+                   n_random: int = 2, spread: float = 0.5, wrist_mm: float = 15.0) -> np.ndarray:
+    """A smooth motion (n_frames, 31): the named key poses (open -> fist -> open -> pinch
+    -> spread), then ``n_random`` natural random poses, eased between (smoothstep), with
+    a slow wrist drift of about ``wrist_mm``."""
+    if n_frames < 2:
+        raise JaxhandError(f"sequence_poses: need at least 2 frames, got {n_frames}")
+    K = [named_pose(k) for k in keys] + list(random_poses(n_random, seed=seed, spread=spread))
+    K = np.stack(K).astype(np.float64)
+    t = np.linspace(0, len(K) - 1, n_frames)
+    i = np.minimum(t.astype(int), len(K) - 2)
+    f = t - i
+    f = f * f * (3 - 2 * f)
+    P = K[i] * (1 - f)[:, None] + K[i + 1] * f[:, None]
+    rng = np.random.default_rng(seed)
+    ph = rng.uniform(0, 2 * np.pi, 3)
+    u = np.linspace(0, 2 * np.pi, n_frames)
+    P[:, 0:3] += wrist_mm * np.sin(u[:, None] * 0.7 + ph[None])
+    return P.astype(np.float32)
+
+
+def simulate_sequence(out_dir, n_frames: int = 100, *, rig_name="4view", seed=0, model=None, color=False):
+    """Write a simulated sequence capture (frames ``000000``.., per-frame truth)."""
+    from . import io as jio
+    from .camera import rig
+
+    model = model or default_hand()
+    cams = rig(rig_name)
+    P = sequence_poses(n_frames, seed=seed)
+    frames, truth = {}, {}
+    for k, p in enumerate(P):
+        name = f"{k:06d}"
+        frames[name] = render_color(model, p, cams, seed=seed + k) if color else render_silhouettes(model, p, cams)
+        t = make_truth(model, p)
+        truth[name] = {"pose": t["pose"], "fingertips_mm": t["fingertips_mm"]}
+    jio.write_capture(out_dir, cams, frames, truth={"pose_units": {"angles": "deg", "lengths": "mm"},
+                                                    "frames": truth})
+    return out_dir
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(prog="python -m jaxhand.sim",
                                  description="Render a simulated capture of the hand model.")
@@ -395,7 +435,17 @@ def main(argv=None):
     ap.add_argument("--rig", default="4view", help="3view, 4view or ring<N>")
     ap.add_argument("--color", action="store_true", help="write blue-board colour frames instead of masks")
     ap.add_argument("--out", default="out/sim", help="capture folder to write")
+    ap.add_argument("--sequence", type=int, default=0, metavar="N",
+                    help="write a smooth N-frame motion (open -> fist -> pinch -> ...) instead of one pose")
     args = ap.parse_args(argv)
+    if args.sequence:
+        try:
+            path = simulate_sequence(args.out, args.sequence, rig_name=args.rig, seed=args.seed, color=args.color)
+        except JaxhandError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        print(f"wrote a {args.sequence}-frame sequence capture {path} (rig {args.rig})")
+        return 0
     try:
         pose = random_poses(1, seed=args.seed, spread=args.spread)[0] if args.pose == "random" else args.pose
         path = simulate_capture(args.out, pose=pose, rig_name=args.rig, color=args.color, seed=args.seed)

@@ -26,9 +26,14 @@ def scene(hand, cams4):
     return truth, masks
 
 
+# Every fit here runs at level 8 with default settings where it can, so the suite
+# compiles each method once (field shapes depend on the level, loop caps are static).
+LEVEL = 8
+
+
 @pytest.fixture(scope="module")
 def field7(scene, cams4):
-    vm = carve(scene[1], cams4, level=7)
+    vm = carve(scene[1], cams4, level=LEVEL)
     return vm, build_field(vm)
 
 
@@ -78,7 +83,7 @@ def test_lm_recovers_paper_mp10_level8(hand, cams4, scene):
     """Regression guard at the accuracy reached (index MP within 3 deg; the issue's
     target is 2 deg, not yet met: see docs/fitting.md)."""
     truth, masks = scene
-    res, _ = fit_frame(masks, cams4, base_pose(), FitSettings(method="lm", level=8), model=hand)
+    res, _ = fit_frame(masks, cams4, base_pose(), FitSettings(method="lm", level=LEVEL), model=hand)
     assert res.ok
     err = abs(np.degrees(float(res.pose[DOF_INDEX["index_mp_flex"]] - truth[DOF_INDEX["index_mp_flex"]])))
     assert err < 3.0, err
@@ -92,7 +97,7 @@ def test_paper_method_on_paper_mp10_level8(hand, cams4, scene):
     (it stops short of the truth: the hull leaves the finger's joints a tie, see
     docs/fitting.md)."""
     truth, masks = scene
-    res, _ = fit_frame(masks, cams4, base_pose(), FitSettings(method="paper", level=8), model=hand)
+    res, _ = fit_frame(masks, cams4, base_pose(), FitSettings(method="paper", level=LEVEL), model=hand)
     assert res.ok
     tr = np.asarray(res.trace_pose)[:, DOF_INDEX["index_mp_flex"]]
     assert tr[0] == 0.0 and tr.max() > np.radians(1.5)
@@ -110,7 +115,7 @@ def test_lm_random_poses_level8(hand, cams4):
     errs, tips = [], []
     for truth in P:
         masks = render_silhouettes(hand, truth, cams4)
-        res, _ = fit_frame(masks, cams4, base_pose(), FitSettings(method="lm", level=8), model=hand)
+        res, _ = fit_frame(masks, cams4, base_pose(), FitSettings(method="lm", level=LEVEL), model=hand)
         e = pose_errors(np.asarray(res.pose), truth, hand)
         errs.append(e["per_dof_deg"])
         tips.append(float(e["tip_mm"]))
@@ -124,14 +129,17 @@ def test_lm_random_poses_level8(hand, cams4):
 
 def test_objectives_both_run(hand, field7, scene, cams4):
     vm, F = field7
+    costs = {}
     for obj in ("paper", "full"):
-        s = LMSettings(objective=obj, max_steps=3)
+        s = LMSettings(objective=obj)
         cov = make_coverage(scene[1], cams4) if obj == "full" else None
         r = fit_lm(hand, F, base_pose(), s, coverage=cov)
         assert r.ok and r.method == "lm"
         # full: the batched start hypotheses' best trace, then the polish
-        n = 4 if obj == "paper" else (s.start_steps + 1) + 4
+        n = s.max_steps + 1 if obj == "paper" else (s.start_steps + 1) + s.max_steps + 1
         assert np.asarray(r.trace_cost).shape == (n,)
+        assert float(r.trace_cost[-1]) <= float(r.trace_cost[0])
+        costs[obj] = r
     with pytest.raises(FitError, match="coverage"):
         fit_lm(hand, F, base_pose(), LMSettings(objective="full"))
 
@@ -139,7 +147,7 @@ def test_objectives_both_run(hand, field7, scene, cams4):
 def test_paper_fit_compiles_once(hand, field7):
     from jaxhand.fit import paper as paper_mod
     _, F = field7
-    s = PaperSettings(max_iter=3)
+    s = PaperSettings()
     fit_paper(hand, F, base_pose(), s)
     n = paper_mod._paper_core._cache_size()
     fit_paper(hand, F, base_pose() + 0.01, s)
@@ -155,12 +163,12 @@ def test_bad_inputs(hand, cams4, scene, field7):
         fit_lm(hand, F, p, LMSettings(objective="paper"))
     # empty masks: a clear jaxhand error, not a crash inside JAX
     with pytest.raises(JaxhandError):
-        fit_frame(np.zeros_like(scene[1]), cams4, base_pose(), FitSettings(level=6), model=hand)
+        fit_frame(np.zeros_like(scene[1]), cams4, base_pose(), FitSettings(level=LEVEL), model=hand)
     # an inconsistent capture (one view from another pose): flagged or clear error, no NaN
     other = render_silhouettes(hand, named_pose("fist"), cams4)
     masks = scene[1].copy(); masks[1] = other[1]
     try:
-        res, _ = fit_frame(masks, cams4, base_pose(), FitSettings(level=6), model=hand)
+        res, _ = fit_frame(masks, cams4, base_pose(), FitSettings(level=LEVEL), model=hand)
     except JaxhandError:
         return
     assert np.all(np.isfinite(np.asarray(res.pose)))
@@ -170,7 +178,7 @@ def test_bad_inputs(hand, cams4, scene, field7):
 def test_cli_default_scene_writes_results(tmp_path):
     from jaxhand.fit.__main__ import main
     out = tmp_path / "fit"
-    rc = main(["--method", "paper", "--level", "6", "--iterations", "5", "--out", str(out), "--quiet"])
+    rc = main(["--method", "paper", "--level", str(LEVEL), "--out", str(out), "--quiet"])
     assert rc == 0
     doc = json.loads((out / "default.json").read_text())
     for key in ("pose", "pose_units", "fingertips_mm", "joints_mm", "inside_rate", "iterations",
@@ -190,7 +198,7 @@ def test_cli_capture_and_errors(tmp_path, capsys):
     from jaxhand.io import pose_to_dict
     init.write_text(json.dumps({"pose": pose_to_dict(base_pose())}))
     rc = main(["--capture", str(cap), "--init", str(init), "--method", "lm", "--objective", "paper",
-               "--level", "6", "--iterations", "5", "--out", str(out), "--quiet", "--save-mesh"])
+               "--level", str(LEVEL), "--out", str(out), "--quiet", "--save-mesh"])
     assert rc == 0
     assert (out / "000000.json").exists() and (out / "000000.ply").exists()
     assert main(["--capture", str(tmp_path / "nope"), "--out", str(out)]) == 2

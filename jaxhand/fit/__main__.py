@@ -39,6 +39,9 @@ def _parse(argv):
                     "captures without --init; off on the default scene, where the base is known)")
     ap.add_argument("--save-mesh", action="store_true", help="write the fitted hand as <frame>.ply")
     ap.add_argument("--overlay", action="store_true", help="write <frame>_overlay.png (model outline over each view)")
+    ap.add_argument("--track", action="store_true", help="fit the frames in order, each warm-started "
+                    "from the previous one (see jaxhand.fit.track)")
+    ap.add_argument("--smooth", type=float, default=0.1, help="--track: temporal smoothness weight (per deg)")
     ap.add_argument("--quiet", action="store_true")
     return ap.parse_args(argv)
 
@@ -133,6 +136,9 @@ def _run(args) -> int:
               f"{' (' + fs.lm.objective + ' objective)' if fs.method == 'lm' else ''}, level {fs.level} "
               f"({fs.size / 2 ** fs.level:g} mm voxels), {len(cams)} views, {len(frames)} frame(s)")
 
+    if args.track:
+        return _run_track(args, model, cams, frames, load, init, fs, out, known_base)
+
     bar = None
     if len(frames) > 3 and not args.quiet:
         from tqdm import tqdm
@@ -178,6 +184,58 @@ def _run(args) -> int:
         print(f"first frame with compilation: {compile_s:.1f} s (times above are after warm-up)")
         print(f"wrote {len(rows)} result file(s) to {out}/")
     return 0 if all(d["ok"] for d in rows) else 1
+
+
+def _run_track(args, model, cams, frames, load, init, fs, out, known_base) -> int:
+    from .. import io as jio
+    from .track import TrackSettings, track
+
+    truths = {}
+
+    def gen():
+        for fr in frames:
+            m, t, _ = load(fr)
+            truths[fr] = t
+            yield fr, m
+
+    if init is None:
+        if args.capture:
+            init = _init_capture(model, load(frames[0])[0], cams, fs)
+        else:
+            from ..sim import base_pose
+            init = base_pose()
+    bar = None
+    if not args.quiet:
+        from tqdm import tqdm
+        bar = tqdm(total=len(frames), unit="frame")
+    t0 = time.perf_counter()
+    stamps = []
+
+    def on_frame(name, res, reinit):
+        stamps.append(time.perf_counter())
+        if bar is not None:
+            bar.update(1)
+
+    results = track(gen(), cams, init, fs, TrackSettings(smooth=args.smooth, free_wrist=not known_base or True),
+                    model=model, on_frame=on_frame)
+    if bar is not None:
+        bar.close()
+    n_re = 0
+    errs = []
+    for fr, res, reinit in results:
+        doc = _result_doc(model, res, truths.get(fr), fr, fs)
+        doc["reinitialised"] = bool(reinit)
+        n_re += bool(reinit)
+        if "errors" in doc:
+            errs.append(doc["errors"]["mean_deg"])
+        jio.write_json_atomic(out / f"{fr}.json", doc)
+    if not args.quiet:
+        steady = np.diff(stamps[1:]) if len(stamps) > 2 else np.array([time.perf_counter() - t0])
+        print(f"tracked {len(results)} frames: {1.0 / np.median(steady):.1f} frames/s after the first "
+              f"(median {np.median(steady) * 1000:.1f} ms/frame), {n_re} (re)initialisation(s)"
+              + (f", mean joint error {np.mean(errs):.2f} deg" if errs else ""))
+        print(f"wrote {len(results)} result file(s) to {out}/")
+    return 0 if all(r.ok for _, r, _ in results) else 1
 
 
 def _init_capture(model, masks, cams, fs):
