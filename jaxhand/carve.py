@@ -1019,7 +1019,9 @@ def main(argv=None) -> int:
     every frame with ``--all``) of a capture folder, print per-level counts and times and
     write the voxel mesh (PLY/OBJ/STL/GLB by extension; ``{frame}`` in ``--out`` is replaced
     by the frame name)."""
-    p = argparse.ArgumentParser(prog="python -m jaxhand.carve", description=main.__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="python -m jaxhand.carve",
+                                description="Carve a capture's silhouettes into a voxel model (octree shape from "
+                                            "silhouette), print per-level counts and times, write the voxel mesh.")
     p.add_argument("capture", help="capture folder (cameras.json + one folder of masks per camera)")
     p.add_argument("--level", type=int, default=7, help="finest octree level (default 7: 4 mm at 512 mm)")
     p.add_argument("--frame", default=None, help="frame name (default: the first)")
@@ -1067,4 +1069,8 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    # Run the package's copy of this module (``jaxhand`` imports it before ``-m`` runs this
+    # file as __main__), so that there is one VoxelModel class and one set of caches.
+    from jaxhand.carve import main as _main
+
+    raise SystemExit(_main())
