@@ -46,13 +46,18 @@ def _time(fn, repeat, warmup=2):
     first = time.perf_counter() - t0
     for _ in range(warmup - 1):
         fn()
-    ts = []
+    ts, cpu = [], []
     for _ in range(repeat):
+        c = time.process_time()
         t = time.perf_counter()
         fn()
         ts.append(time.perf_counter() - t)
+        cpu.append(time.process_time() - c)
     med = statistics.median(ts)
-    return {"median_ms": 1e3 * med, "min_ms": 1e3 * min(ts), "compile_ms": 1e3 * max(first - med, 0.0)}
+    # CPU time of this process (all its threads): on a shared machine it counts the work
+    # done, not the time spent waiting for a core.
+    return {"median_ms": 1e3 * med, "min_ms": 1e3 * min(ts), "cpu_ms": 1e3 * statistics.median(cpu),
+            "compile_ms": 1e3 * max(first - med, 0.0)}
 
 
 def _masks(poses, cams):
@@ -105,8 +110,9 @@ def main(argv=None):
     all_masks = _masks(a.poses, cams)
     print(f"jax {jax.__version__} on {jax.devices()[0].platform}, {os.cpu_count()} CPUs, "
           f"load average {os.getloadavg()[0]:.1f}; 4 views 640x480; poses {list(all_masks)}")
-    print("times in ms: median over the poses of each pose's median (min in brackets); compile apart\n")
-    head = (f"{'level':>5} {'voxel':>6} {'occupied':>9} {'octree':>15} {'compile':>8} {'dense':>15} {'numpy':>15} "
+    print("times in ms: median over the poses of each pose's median (min in brackets); cpu: the octree's "
+          "process CPU time; compile apart\n")
+    head = (f"{'level':>5} {'voxel':>6} {'occupied':>9} {'octree':>15} {'cpu':>6} {'compile':>8} {'dense':>15} {'numpy':>15} "
             f"{'open3d':>10} {'x dense':>8} {'x numpy':>8} {'x o3d':>6} {'equal':>6} {'field':>13}")
     print(head)
     print("-" * len(head))
@@ -142,18 +148,20 @@ def main(argv=None):
         eq = ("yes" if all(equal) else "NO") if equal else "-"
         o3d = f"{med('o3d'):10.1f}" if rows["o3d"] else f"{'n/a':>10}"
         ro3d = f"{med('o3d') / med('oct'):6.0f}" if rows["o3d"] else f"{'-':>6}"
-        print(f"{L:>5} {512 / 2 ** L:>4g}mm {int(statistics.median(occupied)):>9} {cell('oct')} "
+        cpu = statistics.median(x["cpu_ms"] for x in rows["oct"])
+        print(f"{L:>5} {512 / 2 ** L:>4g}mm {int(statistics.median(occupied)):>9} {cell('oct')} {cpu:6.2f} "
               f"{statistics.median(compile_ms):8.0f} {cell('dense')} {cell('numpy')} {o3d} {ratio('dense')} "
               f"{ratio('numpy')} {ro3d} {eq:>6} {med('field'):6.2f} ({mn('field'):4.2f})")
-        summary.append((L, med("oct"), mn("oct"), med("field")))
+        summary.append((L, med("oct"), mn("oct"), med("field"), cpu))
     print()
     if _open3d_carver(cams, 6) is None:
         print("open3d: not installed (optional extra; it needs Debian's libusb-1.0-0) - skipped")
     print("dense / numpy peers: skipped above --dense-max-level / --numpy-max-level (8**L voxels)")
-    for L, med_ms, min_ms, field_ms in summary:
+    for L, med_ms, min_ms, field_ms, cpu in summary:
         if L in TARGETS_MS:
             ok = "met" if med_ms <= TARGETS_MS[L] else "NOT met"
-            print(f"target level {L} carve <= {TARGETS_MS[L]:g} ms: {ok} (median {med_ms:.2f} ms, min {min_ms:.2f} ms)")
+            print(f"target level {L} carve <= {TARGETS_MS[L]:g} ms: {ok} (median {med_ms:.2f} ms, min {min_ms:.2f} ms, "
+                  f"cpu {cpu:.2f} ms)")
         if L in FIELD_TARGET_MS:
             ok = "met" if field_ms <= FIELD_TARGET_MS[L] else "NOT met"
             print(f"target level {L} field build <= {FIELD_TARGET_MS[L]:g} ms: {ok} (median {field_ms:.2f} ms)")
