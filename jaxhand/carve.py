@@ -153,6 +153,8 @@ class VoxelModel(eqx.Module):
         """``(..., level + 1, 3)`` int32: BLACK, GRAY, WHITE octants per level (row 0: the
         root, GRAY). Counted from the colours (NumPy when concrete, JAX under a trace); a
         level's counts are exact even when the next level overflowed."""
+        if not isinstance(self.origin, jax.core.Tracer) and not self.batch_shape:
+            return _counts_np(self.colours).astype(np.int32)
         xp = jnp if isinstance(self.origin, jax.core.Tracer) else np
         rows = [xp.broadcast_to(xp.asarray([0, 1, 0], xp.int32), (*self.batch_shape, 3))]
         for col in self.colours:
@@ -378,25 +380,27 @@ def _aligned_empty(shape, dtype, align=64):
     return raw[off:off + n].view(dtype).reshape(shape)
 
 
-def _binary_u8(masks: np.ndarray) -> np.ndarray:
+def _binary_u8(masks: np.ndarray, out=None) -> np.ndarray:
     if masks.dtype == np.bool_:
         return masks.view(np.uint8)
     if masks.dtype == np.uint8:
         import cv2
 
-        # {0, 255} captures and arbitrary non-zero labels -> {0, 1} (SIMD, ~10 us a view)
+        # {0, 255} captures and arbitrary non-zero labels -> {0, 1} (SIMD, ~15 us a view)
         flat = masks.reshape(-1, masks.shape[-1])
-        return cv2.threshold(flat, 0, 1, cv2.THRESH_BINARY)[1].reshape(masks.shape)
+        dst = None if out is None else out.reshape(flat.shape)
+        return cv2.threshold(flat, 0, 1, cv2.THRESH_BINARY, dst=dst)[1].reshape(masks.shape)
     return (masks != 0).view(np.uint8)
 
 
-def summed_area_tables(masks, *, out=None) -> np.ndarray:
+def summed_area_tables(masks, *, out=None, scratch=None) -> np.ndarray:
     """Summed-area tables of binary masks: ``(..., H, W)`` (non-zero = hand) ->
     ``(..., H + 1, W + 1)`` int32 with ``S[y, x] = #hand pixels in rows < y, columns < x``.
-    Made by ``cv2.integral`` into a 64-byte aligned buffer (``out`` to reuse one)."""
+    Made by ``cv2.integral`` into a 64-byte aligned buffer (``out`` to reuse one; ``scratch``
+    a uint8 buffer of the masks' shape for the binarised masks)."""
     import cv2
 
-    m = _binary_u8(np.ascontiguousarray(masks))
+    m = _binary_u8(np.ascontiguousarray(masks), scratch)
     lead, (H, W) = m.shape[:-2], m.shape[-2:]
     flat = m.reshape(-1, H, W)
     if out is None:
@@ -414,12 +418,13 @@ def _reused_sat(masks):
     bufs = getattr(_BUFFERS, "d", None)
     if bufs is None:
         bufs = _BUFFERS.d = {}
-    buf = bufs.get(key)
-    if buf is None:
+    hit = bufs.get(key)
+    if hit is None:
         if len(bufs) > 8:
             bufs.clear()
-        buf = bufs[key] = _aligned_empty((*key[:-2], key[-2] + 1, key[-1] + 1), np.int32)
-    return summed_area_tables(masks, out=buf)
+        hit = bufs[key] = (_aligned_empty((*key[:-2], key[-2] + 1, key[-1] + 1), np.int32),
+                           np.empty(key, np.uint8))
+    return summed_area_tables(masks, out=hit[0], scratch=hit[1])
 
 
 # --------------------------------------------------------------------------- the octant test
@@ -632,11 +637,9 @@ def _pads(rig_np, origin, size, base_pad, level, H, W) -> np.ndarray:
     return (base_pad + np.cumsum(out[::-1], axis=0)[::-1]).astype(np.float32)
 
 
-def _root_diag(rig_np, origin, size, pad, sat, H, W) -> np.ndarray:
-    """Per view ``(N, 4)`` int: hand pixels; hand pixels outside the workspace's projected
-    rectangle; pixels of that rectangle inside the image; workspace wholly in front."""
+def _root_rects(rig_np, origin, size, pad, H, W):
+    """The workspace's projected rectangle per view: ``(x0, x1, y0, y1, front)`` arrays (N,)."""
     K, dist, R, t = rig_np
-    n = K.shape[0]
     X = origin + size * _CHILD_BITS.astype(np.float64)
     xc = np.einsum("vij,cj->vci", R, X) + t[:, None, :]  # (N, 8, 3)
     z = xc[..., 2]
@@ -647,11 +650,53 @@ def _root_diag(rig_np, origin, size, pad, sat, H, W) -> np.ndarray:
     x1 = np.clip(np.floor(u.max(1) + pad + 0.5) + 1, 0, W).astype(np.int64)
     y0 = np.clip(np.floor(vv.min(1) - pad + 0.5), 0, H).astype(np.int64)
     y1 = np.clip(np.floor(vv.max(1) + pad + 0.5) + 1, 0, H).astype(np.int64)
-    i = np.arange(n)
+    return x0, x1, y0, y1, front
+
+
+def _root_diag(rects, sat, H, W) -> np.ndarray:
+    """Per view ``(N, 4)`` int: hand pixels; hand pixels outside the workspace's projected
+    rectangle; pixels of that rectangle inside the image; workspace wholly in front."""
+    x0, x1, y0, y1, front = rects
+    i = np.arange(len(x0))
     total = sat[:, -1, -1].astype(np.int64)
     inside = sat[i, y1, x1] - sat[i, y0, x1] - sat[i, y1, x0] + sat[i, y0, x0]
     return np.stack([total, np.where(front, total - inside, 0), np.where(front, (x1 - x0) * (y1 - y0), H * W),
                      front.astype(np.int64)], -1)
+
+
+class _Setup(NamedTuple):
+    pads: np.ndarray  # (level + 1, N) float32
+    origin32: np.ndarray  # (3,) float32
+    rects: tuple  # the workspace's rectangle per view (see _root_rects)
+
+
+_SETUPS: "OrderedDict[tuple, _Setup]" = OrderedDict()
+
+
+def _setup(rig_, origin, size, pad, level, H, W):
+    """Everything that depends on the cameras and the workspace only, cached (a few
+    hundred microseconds of NumPy a call otherwise)."""
+    key = (tuple(id(c) for c in rig_.cams), tuple(origin.tolist()), size, pad, level, H, W)
+    with _RIGS_LOCK:
+        hit = _SETUPS.get(key)
+    if hit is not None:
+        return hit
+    pads = _pads(rig_.np, origin, size, pad, level, H, W)
+    st = _Setup(pads, np.asarray(origin, np.float32), _root_rects(rig_.np, origin, size, pads[0], H, W))
+    with _RIGS_LOCK:
+        _SETUPS[key] = st
+        while len(_SETUPS) > 32:
+            _SETUPS.popitem(last=False)
+    return st
+
+
+def _counts_np(colours) -> np.ndarray:
+    """``(level + 1, 3)`` BLACK, GRAY, WHITE per level from one frame's colour arrays."""
+    rows = [np.array([0, 1, 0], np.int64)]
+    for col in colours:
+        b = np.bincount(np.asarray(col).reshape(-1).view(np.uint8), minlength=256)  # UNUSED -> 255
+        rows.append(np.array([b[BLACK], b[GRAY], b[WHITE]], np.int64))
+    return np.stack(rows)
 
 
 # --------------------------------------------------------------------------- the jitted core
@@ -694,6 +739,7 @@ def _carve_core(sat, K, dist, R, t, origin, pads, *, size, level, capacity, H, W
     sat_flat = sat.reshape(-1)
     pred = origin[0] == origin[0]  # true at run time (origin is finite), unknown to XLA
     out_par, out_col = [], []
+    ngray = [jnp.int32(0)] * level  # true GRAY counts of the compacted levels (overflow check)
 
     # The head: every octant of levels 0..s-1 is split in one batch (tiny levels cost
     # their fixed per-operation overhead, not arithmetic). Because a child's rectangle
@@ -716,6 +762,7 @@ def _carve_core(sat, K, dist, R, t, origin, pads, *, size, level, capacity, H, W
     if s < level:
         xyz = jnp.asarray(hxyz[offs[s - 1]:offs[s]])
         parents, n_par = _compact(out_col[-1] == GRAY, xyz, capacity[s])
+        ngray[s] = n_par
         n_par = jnp.minimum(n_par, capacity[s])
 
     for lv in range(s + 1, level + 1):
@@ -725,9 +772,10 @@ def _carve_core(sat, K, dist, R, t, origin, pads, *, size, level, capacity, H, W
         out_col.append(colour)
         if lv < level:
             parents, n_par = _compact(colour == GRAY, _unpack(parents), capacity[lv])
+            ngray[lv] = n_par
             n_par = jnp.minimum(n_par, capacity[lv])
-    return VoxelModel(tuple(out_par), tuple(out_col), origin, size=size,
-                      level=level, capacity=tuple(capacity))
+    vm = VoxelModel(tuple(out_par), tuple(out_col), origin, size=size, level=level, capacity=tuple(capacity))
+    return vm, jnp.stack(ngray).astype(jnp.int32)
 
 
 HEAD_LEVELS = 3
@@ -824,15 +872,19 @@ def _check_views(diag, cameras, origin, size, where=""):
                              f"projection of the {_ws_text(origin, size)}: the workspace does not contain the hand")
 
 
-def _check_result(counts, level, capacity, origin, size, allow_empty, where=""):
+def _check_result(vm, ngray, level, capacity, origin, size, allow_empty, where=""):
+    """Overflow (from the core's true GRAY counts) and, unless allowed, an empty model."""
     for lv in range(1, level):
-        need = int(counts[lv, 1])
+        need = int(ngray[lv])
         if need > capacity[lv]:
             raise CarveError(f"{where}octree overflow at level {lv} ({size / 2 ** lv:g} mm octants): {need} GRAY "
                              f"octants, capacity {capacity[lv]}; pass a larger capacity= (e.g. "
                              f"capacity={_suggest(need, lv, level)}) or check the masks (a mask that covers "
                              "the whole image makes everything GRAY)")
-    if not allow_empty and counts[:, 0].sum() + counts[-1, 1] == 0:
+    if allow_empty or (np.asarray(vm.colours[-1]) >= GRAY).any():  # the usual, cheap answer
+        return
+    counts = _counts_np(vm.colours)
+    if counts[:, 0].sum() + counts[-1, 1] == 0:
         raise CarveError(f"{where}the silhouettes have no common volume in the {_ws_text(origin, size)}: every "
                          "octant was carved away; check the calibration, the masks and the workspace")
 
@@ -882,13 +934,13 @@ def carve(masks, cameras: Sequence[Camera], *, level: int = 7, center=(0.0, 0.0,
     origin, size = workspace_bounds(center, size)
     caps = _effective_capacity(_resolve_capacity(capacity, level, size), level)
     rig_ = _rig(cameras)
-    pads = _pads(rig_.np, origin, size, float(pad), level, H, W)
+    st = _setup(rig_, origin, size, float(pad), level, H, W)
     sat = _reused_sat(m)
     _check_empty(sat, cameras, allow_empty)
-    _check_views(_root_diag(rig_.np, origin, size, pads[0], sat, H, W), cameras, origin, size)
-    vm = _core_fn(size, level, caps, H, W, False, rig_.distorted)(
-        jax.device_put(sat, may_alias=True), *rig_.jax, jnp.asarray(origin, jnp.float32), pads)
-    _check_result(np.asarray(vm.counts), level, caps, origin, size, allow_empty)
+    _check_views(_root_diag(st.rects, sat, H, W), cameras, origin, size)
+    # NumPy arguments go straight in: the aligned table is read in place (no device_put).
+    vm, ngray = _core_fn(size, level, caps, H, W, False, rig_.distorted)(sat, *rig_.jax, st.origin32, st.pads)
+    _check_result(vm, np.asarray(ngray), level, caps, origin, size, allow_empty)
     return vm
 
 
@@ -901,16 +953,15 @@ def carve_batch(masks, cameras: Sequence[Camera], *, level: int = 7, center=(0.0
     origin, size = workspace_bounds(center, size)
     caps = _effective_capacity(_resolve_capacity(capacity, level, size), level)
     rig_ = _rig(cameras)
-    pads = _pads(rig_.np, origin, size, float(pad), level, H, W)
+    st = _setup(rig_, origin, size, float(pad), level, H, W)
     sat = summed_area_tables(m)
     _check_empty(sat, cameras, allow_empty)
     for b in range(m.shape[0]):
-        _check_views(_root_diag(rig_.np, origin, size, pads[0], sat[b], H, W), cameras, origin, size, f"frame {b}: ")
-    vm = _core_fn(size, level, caps, H, W, True, rig_.distorted)(
-        jax.device_put(sat, may_alias=True), *rig_.jax, jnp.asarray(origin, jnp.float32), pads)
-    counts = np.asarray(vm.counts)
+        _check_views(_root_diag(st.rects, sat[b], H, W), cameras, origin, size, f"frame {b}: ")
+    vm, ngray = _core_fn(size, level, caps, H, W, True, rig_.distorted)(sat, *rig_.jax, st.origin32, st.pads)
+    ngray = np.asarray(ngray)
     for b in range(m.shape[0]):
-        _check_result(counts[b], level, caps, origin, size, allow_empty, f"frame {b}: ")
+        _check_result(vm.frame(b), ngray[b], level, caps, origin, size, allow_empty, f"frame {b}: ")
     return vm
 
 
