@@ -16,7 +16,6 @@ import pytest
 
 sys.path.insert(0, os.path.dirname(__file__))  # test_field.py imports the scene helpers
 
-import jax  # noqa: E402
 
 import importlib  # noqa: E402
 
