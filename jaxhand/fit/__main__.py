@@ -113,9 +113,11 @@ def _run(args) -> int:
             truth = named_pose(cfg.scene_pose)
         frames = ["default"]
 
+        render_silhouettes(model, truth, cams)  # compile the renderer's skinning once
+
         def load(fr):
             t0 = time.perf_counter()
-            m = render_silhouettes(model, truth, cams)
+            m = render_silhouettes(model, truth, cams)  # the "silhouettes" stage: the simulator
             return m, truth, (time.perf_counter() - t0) * 1000.0
         known_base = not args.free_wrist
         source = f"built-in scene (pose {cfg.scene_pose}, rig {cfg.scene_rig})"
@@ -285,7 +287,8 @@ def _result_doc(model, res, truth, frame, fs) -> dict:
 def _print_row(d):
     t = d["time_ms"]
     s = (f"  {d['frame']}: {d['method']:5s} {d['status']:9s} it {d['iterations']:3d}  inside {d['inside_rate']:.3f}  "
-         f"carve {t['carve']:.1f} ms  field {t['field']:.1f} ms  fit {t['fit']:.1f} ms  total {t['total']:.1f} ms")
+         f"silhouettes {t['silhouettes']:.1f} ms  carve {t['carve']:.1f} ms  field {t['field']:.1f} ms  "
+         f"fit {t['fit']:.1f} ms  total {t['total']:.1f} ms")
     if "errors" in d:
         e = d["errors"]
         s += f"  | error mean {e['mean_deg']:.2f} deg, max {e['max_deg']:.2f} deg, fingertips {e['fingertips_mm']:.2f} mm"
