@@ -41,7 +41,6 @@ import difflib
 import functools
 import hashlib
 import json
-import math
 import os
 import sys
 import time
@@ -213,7 +212,6 @@ class SweepConfig:
     run: RunOptions = RunOptions()
 
     def __post_init__(self):
-        from .camera import RIG_NAMES  # noqa: F401  (validates via rig())
         if not self.methods:
             object.__setattr__(self, "methods", _default_methods())
         for what, items in (("levels", self.levels), ("views", self.views), ("degradations", self.degradations),
@@ -274,7 +272,14 @@ def _build(cls, table: dict, where: str, **extra):
         raise ConfigError(f"{where}: expected a table, got {type(table).__name__}")
     names = {f.name for f in dataclasses.fields(cls)}
     _check_keys(table, names - set(extra), where)
-    kw = {k: tuple(v) if isinstance(v, list) else v for k, v in table.items()}
+    defaults = {f.name: f.default for f in dataclasses.fields(cls)}
+    kw = {}
+    for k, v in table.items():
+        if isinstance(v, list):
+            v = tuple(v)
+        elif isinstance(defaults.get(k), float) and isinstance(v, int) and not isinstance(v, bool):
+            v = float(v)  # 1 and 1.0 are the same setting (and hash alike)
+        kw[k] = v
     kw.update(extra)
     try:
         return cls(**kw)
@@ -392,9 +397,11 @@ def _plain(obj):
 
 
 def config_identity(cfg: SweepConfig) -> dict:
-    """What a sweep's results depend on: the config without :class:`RunOptions`."""
+    """What a sweep's results depend on: the config without its name and
+    :class:`RunOptions`."""
     d = _plain(cfg)
     d.pop("run")
+    d.pop("name")
     return d
 
 
@@ -557,9 +564,9 @@ def choose_execution(run: RunOptions, backend: str | None = None) -> tuple[int, 
     accel = backend != "cpu"
     n_dev = run.devices or len(jax.local_devices())
     n_dev = min(n_dev, len(jax.local_devices()))
-    fit = run.fit if run.fit != "auto" else ("vmap" if accel or n_dev > 1 else "loop")
+    fit = run.fit if run.fit != "auto" else ("vmap" if accel else "loop")
     carve = run.carve if run.carve != "auto" else ("batch" if accel else "loop")
-    batch = run.batch or (64 if accel else (n_dev if fit == "vmap" else 1))
+    batch = run.batch or (64 if accel or fit == "vmap" else 1)
     if fit == "loop":
         n_dev = 1
     return batch, carve, fit, n_dev
@@ -692,7 +699,7 @@ def _prepare_out(cfg: SweepConfig, out: Path, restart: bool):
                 p.unlink()
         for p in out.glob("done-*.json"):
             p.unlink()
-    doc = {"hash": h, "config": ident, "jaxhand_version": _code_version(), "n_rows": cfg.n_rows,
+    doc = {"name": cfg.name, "hash": h, "config": ident, "jaxhand_version": _code_version(), "n_rows": cfg.n_rows,
            "created": time.strftime("%Y-%m-%dT%H:%M:%S")}
     write_json_atomic(meta, doc)
     return doc
@@ -702,7 +709,8 @@ def _load_out_config(out: Path) -> SweepConfig:
     meta = out / "sweep.json"
     if not meta.exists():
         raise ConfigError(f"{out}: no sweep.json (not a sweep folder)")
-    return _config_from_identity(json.loads(meta.read_text())["config"])
+    doc = json.loads(meta.read_text())
+    return _config_from_identity(dict(doc["config"], name=doc.get("name", "sweep")))
 
 
 def _config_from_identity(d: dict) -> SweepConfig:
@@ -711,7 +719,7 @@ def _config_from_identity(d: dict) -> SweepConfig:
     mk = lambda cls, dd: cls(**{k: t(v) for k, v in dd.items()})  # noqa: E731
     methods = tuple(MethodSpec(m["name"], m["method"], mk(PaperSettings, m["paper"]), mk(LMSettings, m["lm"]))
                     for m in d["methods"])
-    return SweepConfig(name=d["name"], poses=mk(PoseSpec, d["poses"]), views=tuple(d["views"]),
+    return SweepConfig(name=d.get("name", "sweep"), poses=mk(PoseSpec, d["poses"]), views=tuple(d["views"]),
                        degradations=tuple(mk(DegradationSpec, x) for x in d["degradations"]),
                        starts=tuple(mk(StartSpec, x) for x in d["starts"]), levels=tuple(d["levels"]),
                        methods=methods, center=tuple(d["center"]), size=d["size"],
@@ -810,6 +818,10 @@ class _Warm:
         self.seen.add(key)
         self.total_ms += comp
         return r, dt, comp
+
+
+#: Programs this process has compiled (JAX keeps them in memory across sweeps).
+_WARM = _Warm()
 
 
 class _Fields:
@@ -927,6 +939,17 @@ def _replicate(tree, n_dev: int):
     return jax.device_put(tree, NamedSharding(mesh, P()))
 
 
+_MODELS: dict = {}
+
+
+def _replicated_model(model, n_dev):
+    key = (id(model), n_dev)
+    if key not in _MODELS:
+        _MODELS.clear()
+        _MODELS[key] = (model, _replicate(model, n_dev))  # the model kept alive: its id stays its own
+    return _MODELS[key][1]
+
+
 def _fit_frames(ms: MethodSpec, model, fields: _Fields, idx, starts, covs, mode, batch, n_dev, warm: _Warm, key):
     """Fit frames ``idx`` of ``fields`` from ``starts``; per frame ``(pose, trace_pose,
     trace_cost, trace_inside, iterations, ok, status, t_fit_ms, batch_size, n_devices,
@@ -955,7 +978,7 @@ def _fit_frames(ms: MethodSpec, model, fields: _Fields, idx, starts, covs, mode,
     F = _shard(fields.stacked([idx[j] for j in sel]), n_dev)
     P0 = _shard(jnp.asarray(np.stack([starts[j] for j in sel]), jnp.float32), n_dev)
     C = _shard(_stack([covs[j] if need_cov else empty_coverage(1) for j in sel]), n_dev)
-    M = _replicate(model, n_dev)
+    M = _replicated_model(model, n_dev)
     fn = _vmapped_fit(ms.method, ms.settings)
     res, dt, comp = warm.timed(("vfit", key, B, n_dev), lambda: fn(M, F, P0, C))
     n_dev = len(res[0].sharding.device_set)  # what the batch actually ran on
@@ -1044,10 +1067,6 @@ def _row(cfg, ctx, k: RowKey, start, fit, nvox, t_sim, t_carve, t_field, t_comp,
     return row
 
 
-class _Interrupted(Exception):
-    pass
-
-
 def run_sweep(cfg: SweepConfig, out, *, restart: bool = False, model=None, process_id: int | None = None,
               num_processes: int | None = None, on_rows: Callable[[int], None] | None = None,
               quiet: bool = False, merge: bool = True):
@@ -1064,13 +1083,17 @@ def run_sweep(cfg: SweepConfig, out, *, restart: bool = False, model=None, proce
     """
     import jax
     out = Path(out)
-    _prepare_out(cfg, out, restart)
     pid = jax.process_index() if process_id is None else process_id
     nproc = jax.process_count() if num_processes is None else num_processes
+    if restart and nproc > 1:
+        raise ConfigError("restart with several processes would let one delete another's fresh rows: "
+                          "clear the folder once (a one-process --restart, or rm) and start the processes again")
+    _prepare_out(cfg, out, restart)
     batch, carve_mode, fit_mode, n_dev = choose_execution(cfg.run)
     backend = jax.default_backend()
     ctx = _Ctx(cfg, model)
-    warm = _Warm()
+    warm = _WARM
+    warm.total_ms = 0.0
     done = set(read_rows(out).column("row_id").to_pylist())
     units = [u for i, u in enumerate(_work_units(cfg, batch)) if i % nproc == pid]
     L, M, S = len(cfg.levels), len(cfg.methods), len(cfg.starts)
@@ -1098,18 +1121,18 @@ def run_sweep(cfg: SweepConfig, out, *, restart: bool = False, model=None, proce
             masks, t_sim, sim_err, t_comp = {}, {}, {}, {p: 0.0 for p in need}
             for p in need:
                 try:
-                    masks[p], t_sim[p], t_comp[p] = warm.timed(("sim", v), lambda: ctx.simulate(p, v, d))
+                    masks[p], t_sim[p], t_comp[p] = warm.timed(("sim", cfg.views[v]), lambda: ctx.simulate(p, v, d))
                 except JaxhandError as e:
                     sim_err[p] = f"simulate: {type(e).__name__}: {e}"
                     t_sim[p] = 0.0
-            covs = {}
+            covs, cov_ms = {}, {}
             for l in range(L):
                 ps_l = sorted({p for (ll, _, _), ps in todo.items() if ll == l for p in ps})
                 if not ps_l:
                     continue
                 ok_p = [p for p in ps_l if p in masks]
                 fields, nvox, tcv, tfd, tk, errs = _carve_frames([masks[p] for p in ok_p], cams, cfg.levels[l],
-                                                                 cfg, carve_mode, warm, v, batch)
+                                                                 cfg, carve_mode, warm, cfg.views[v], batch)
                 per = {p: (i if fields.ok(i) else None, nvox[i], tcv[i], tfd[i], errs[i])
                        for i, p in enumerate(ok_p)}
                 for i, p in enumerate(ok_p):
@@ -1125,15 +1148,20 @@ def run_sweep(cfg: SweepConfig, out, *, restart: bool = False, model=None, proce
                             continue
                         good = [p for p in ps if per[p][0] is not None]
                         starts = {p: ctx.start_pose(p, s) for p in ps}
-                        if ms.method == "lm" and ms.lm.objective == "full" and ms.lm.w_cover > 0:
+                        need_cov = ms.method == "lm" and ms.lm.objective == "full" and ms.lm.w_cover > 0
+                        if need_cov:
                             from .fit.lm import make_coverage
                             for p in good:
                                 if p not in covs:
+                                    t0 = time.perf_counter()
                                     covs[p] = make_coverage(masks[p], cams, cfg.center)
+                                    cov_ms[p] = _ms(t0)
                         fits = _fit_frames(ms, ctx.model, fields, [per[p][0] for p in good], [starts[p] for p in good],
                                            [covs.get(p) for p in good], fit_mode, batch, n_dev, warm,
-                                           (m, l, len(cams)))
+                                           (ms.method, ms.settings, cfg.levels[l], len(cams)))
                         fit_of = dict(zip(good, fits))
+                        if need_cov:  # the coverage data is part of the fit's cost (as in fit_frame)
+                            fit_of = {p: f[:7] + (f[7] + cov_ms[p],) + f[8:] for p, f in fit_of.items()}
                         rows = []
                         for p in ps:
                             f, nv, tc_, tf_, err = per[p]

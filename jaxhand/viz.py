@@ -11,7 +11,6 @@ columns: :func:`load_results` gives ``{column: numpy array or list}``.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 

@@ -1,9 +1,8 @@
 """The research notebooks run top to bottom from a fresh kernel at their small defaults
 (any cell error fails), and are stored without outputs.
 
-The kernels share a persistent JAX compilation cache with each other and with
-tests/test_sweep.py (same folder under pytest's base temp), so the programs they have in
-common compile once per test session.
+Their small defaults use the fit tests' levels (7-8) and default method settings, so the
+fitters come from the suite's persistent compilation cache (tests/conftest.py).
 """
 
 from __future__ import annotations
@@ -46,15 +45,12 @@ def _execute(path: Path, workdir: Path):
     return f"{path.name}: error outputs {errors}" if errors else None
 
 
-def test_notebooks_execute(tmp_path, tmp_path_factory, monkeypatch):
-    """Every notebook, each in a fresh kernel. The first one runs alone and fills the
-    compilation cache; the others then run side by side (their programs mostly hit it)."""
+def test_notebooks_execute(tmp_path, monkeypatch):
+    """Every notebook, each in a fresh kernel (which inherits the suite's persistent
+    compilation cache, tests/conftest.py). The first runs alone and fills the cache with
+    what the fit tests have not; the others then run side by side."""
     from concurrent.futures import ThreadPoolExecutor
 
-    cache = tmp_path_factory.getbasetemp() / "jaxhand-jax-cache"
-    cache.mkdir(exist_ok=True)
-    monkeypatch.setenv("JAX_COMPILATION_CACHE_DIR", str(cache))
-    monkeypatch.setenv("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.3")
     monkeypatch.setenv("JAX_PLATFORMS", "cpu")
     monkeypatch.setenv("PYTHONPATH", str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     monkeypatch.setenv("MPLBACKEND", "Agg")

@@ -1,9 +1,10 @@
 """Sweeps: the grid, the results file, resume after an interruption, refusal of a changed
 config, sharding over 2 CPU devices and a 2-process run.
 
-Kept small (2 poses x 2 levels x 2 methods at levels 5-6, short iteration caps): compile
-time dominates, so one sweep is run per module and shared, and the subprocesses share a
-persistent compilation cache with this process (the notebooks' test uses the same one).
+Kept small (2 poses x 2 levels x 2 methods): compile time dominates. The grid uses the
+fit tests' rig, levels and default settings (4 views; levels 7 and 8 share one field size,
+so one compiled fit per method), one sweep is shared by the module, and the subprocesses
+inherit the suite's persistent compilation cache (tests/conftest.py).
 """
 
 from __future__ import annotations
@@ -26,13 +27,11 @@ from jaxhand import sweep as sw  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 
-# The small grid of the acceptance test (default method settings). The notebooks' small
-# defaults use the same rig, levels and settings, so they share compiled programs through
-# the persistent compilation cache.
+# The acceptance grid (default method settings).
 SMALL = {
     "name": "test-small",
-    "views": ["3view"],
-    "levels": [5, 6],
+    "views": ["4view"],
+    "levels": [7, 8],
     "methods": ["paper", "lm-paper"],
     "poses": {"named": ["paper-mp10", "point"]},
     "run": {"progress": False},
@@ -40,38 +39,9 @@ SMALL = {
 TIME_COLS = {"t_sim_ms", "t_carve_ms", "t_field_ms", "t_fit_ms", "t_total_ms", "t_compile_ms"}
 
 
-def _cache_dir(tmp_path_factory) -> Path:
-    d = tmp_path_factory.getbasetemp() / "jaxhand-jax-cache"
-    d.mkdir(exist_ok=True)
-    return d
-
-
-@pytest.fixture(scope="module")
-def jax_cache(tmp_path_factory):
-    """Turn JAX's persistent compilation cache on in this process for the module (and
-    restore the previous setting after), so the subprocesses can reuse its programs."""
-    import jax
-    d = _cache_dir(tmp_path_factory)
-    old = (jax.config.jax_compilation_cache_dir, jax.config.jax_persistent_cache_min_compile_time_secs)
-    try:
-        from jax._src import compilation_cache as cc
-    except ImportError:  # pragma: no cover - private module moved: run without the cache
-        cc = None
-    jax.config.update("jax_compilation_cache_dir", str(d))
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.3)
-    if cc is not None:
-        cc.reset_cache()
-    yield d
-    jax.config.update("jax_compilation_cache_dir", old[0])
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", old[1])
-    if cc is not None:
-        cc.reset_cache()
-
-
-def _env(cache: Path, **extra) -> dict:
-    env = dict(os.environ)
-    env.update({"JAX_COMPILATION_CACHE_DIR": str(cache), "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0.3",
-                "PYTHONPATH": str(ROOT) + os.pathsep + env.get("PYTHONPATH", ""), "JAX_PLATFORMS": "cpu"})
+def _env(**extra) -> dict:
+    env = dict(os.environ)  # the suite's JAX_COMPILATION_CACHE_DIR included
+    env.update({"PYTHONPATH": str(ROOT) + os.pathsep + env.get("PYTHONPATH", ""), "JAX_PLATFORMS": "cpu"})
     env.update(extra)
     return env
 
@@ -84,7 +54,7 @@ def _cfg(**over):
 
 
 @pytest.fixture(scope="module")
-def small(tmp_path_factory, jax_cache, background):
+def small(tmp_path_factory, background):
     # `background` first: its subprocesses run while this process sweeps.
     out = tmp_path_factory.mktemp("sweep") / "small"
     cfg = _cfg()
@@ -123,7 +93,7 @@ def test_small_sweep_columns_and_grid(small):
     assert len(set(ids)) == len(ids)
     assert [r["row_index"] for r in rows] == list(range(len(rows)))  # grid order
     assert {(r["pose"], r["level"], r["method"]) for r in rows} == {
-        (p, lv, m) for p in ("paper-mp10", "point") for lv in (5, 6) for m in ("paper", "lm-paper")}
+        (p, lv, m) for p in ("paper-mp10", "point") for lv in (7, 8) for m in ("paper", "lm-paper")}
     for r in rows:
         T = 41 if r["method"] == "paper" else 31  # the default caps + the start
         assert r["status"] in ("converged", "max_iter") and r["ok"] and r["error"] == ""
@@ -131,14 +101,14 @@ def test_small_sweep_columns_and_grid(small):
         for c in ("trace_err_mean_deg", "trace_err_max_deg", "trace_tip_mm", "trace_inside", "trace_cost"):
             assert len(r[c]) == T, c
         assert np.asarray(r["trace_err_dof_deg"]).shape == (T, 25)
-        assert r["voxel_mm"] == 512 / 2 ** r["level"] and r["n_views"] == 3
+        assert r["voxel_mm"] == 512 / 2 ** r["level"] and r["n_views"] == 4
         assert r["solver"] == ("paper" if r["method"] == "paper" else "lm")
         assert r["trace_err_mean_deg"][-1] == pytest.approx(r["err_mean_deg"], abs=1e-4)
         assert 0 <= r["inside_rate"] <= 1 and r["t_fit_ms"] > 0
         assert r["t_total_ms"] == pytest.approx(r["t_sim_ms"] + r["t_carve_ms"] + r["t_field_ms"] + r["t_fit_ms"],
                                                 rel=1e-4)
     summ = sw.summary_table(disk)
-    assert [(s["level"], s["method"]) for s in summ] == [(5, "paper"), (5, "lm-paper"), (6, "paper"), (6, "lm-paper")]
+    assert [(s["level"], s["method"]) for s in summ] == [(7, "paper"), (7, "lm-paper"), (8, "paper"), (8, "lm-paper")]
     assert all(s["rows"] == 2 for s in summ)
 
 
@@ -150,7 +120,7 @@ def test_sweep_equals_fitting_one_at_a_time(small):
 
     cfg, _, table = small
     model = default_hand()
-    cams = rig("3view")
+    cams = rig("4view")
     poses, truths = [], []
     for r in table.to_pylist():
         truth = named_pose(r["pose"])
@@ -223,7 +193,7 @@ def test_interrupt_and_resume_gives_the_same_file(small, tmp_path):
 
 def test_changed_config_is_refused(small, tmp_path, capsys):
     cfg, out, _ = small
-    changed = _cfg(levels=[5, 7])
+    changed = _cfg(levels=[6, 8])
     with pytest.raises(sw.SweepRefused) as e:
         sw.run_sweep(changed, out, quiet=True)
     msg = str(e.value)
@@ -285,7 +255,7 @@ def test_plots_and_overlay(small, tmp_path):
     names = sorted(p.name for p in (tmp_path / "fig").glob("*.png"))
     assert names == sorted(f"{s}.png" for s in ("fig13_error_per_iteration", "fig14_inside_per_iteration",
                                                  "level_tradeoff", "paper_vs_lm"))
-    model, cams = default_hand(), rig("3view")
+    model, cams = default_hand(), rig("4view")
     truth = named_pose("point")
     p = viz.save_overlay(tmp_path / "ov.png", model, named_pose("flat"), render_silhouettes(model, truth, cams),
                          cams, truth=truth)
@@ -314,24 +284,24 @@ class _Proc:
         return self.rc, self.err
 
 
-# The subprocess run: 4 poses x level 5 x paper, 2 processes (jax.distributed) with 2
+# The subprocess run: 4 poses x level 8 x paper, 2 processes (jax.distributed) with 2
 # forced host devices each; each process fits its chunk of 2 poses as one vmapped batch
 # sharded over its 2 devices. One run checks sharding and multi-process at once (every
 # extra process costs a cold compile: a CPU process other than process 0 cannot read the
 # persistent cache, whose keys include the device assignment).
-DIST = dict(SMALL, levels=[5], methods=["paper"], poses={"named": ["paper-mp10", "point", "fist", "spread"]},
+DIST = dict(SMALL, levels=[8], methods=["paper"], poses={"named": ["paper-mp10", "point", "fist", "spread"]},
             run={"progress": False, "fit": "vmap", "batch": 2, "devices": 2})
 
 
 @pytest.fixture(scope="module")
-def background(tmp_path_factory, jax_cache):
+def background(tmp_path_factory):
     """Starts the subprocess run (see DIST) so that it overlaps this process's work."""
     tmp = tmp_path_factory.mktemp("bg")
     cfg_file = tmp / "d.toml"
     cfg_file.write_text(_toml(DIST))
     port = _free_port()
     out = tmp / "dist"
-    env = _env(jax_cache, XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    env = _env(XLA_FLAGS="--xla_force_host_platform_device_count=2")
     procs = [_Proc([sys.executable, "-m", "jaxhand.sweep", "--config", str(cfg_file), "--out", str(out),
                     "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", str(i)], env)
              for i in range(2)]
