@@ -8,10 +8,10 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
-import tomllib
 from pathlib import Path
 
 from .errors import ConfigError
+from .io import read_toml
 from .fit.api import FitSettings
 from .fit.common import LMSettings, PaperSettings
 
@@ -49,12 +49,7 @@ def load_config(path=None) -> Config:
             return Config()
         path = DEFAULT_CONFIG
     p = Path(path)
-    try:
-        doc = tomllib.loads(p.read_text())
-    except FileNotFoundError:
-        raise ConfigError(f"config {p}: file not found") from None
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"config {p}: invalid TOML: {e}") from None
+    doc = read_toml(p, what="config")
     allowed = {"scene", "fit", "paper", "lm"}
     for k in doc:
         if k not in allowed:

@@ -197,6 +197,22 @@ def read_json(path, *, what: str | None = None):
         raise CaptureError(f"{path}: invalid JSON at line {e.lineno} column {e.colno}: {e.msg}") from None
 
 
+def read_toml(path, *, what: str = "config") -> dict:
+    """Parse a TOML file; a missing file or a syntax error becomes :class:`ConfigError`
+    naming ``what`` and the path."""
+    import tomllib
+
+    from .errors import ConfigError
+
+    p = Path(path)
+    try:
+        return tomllib.loads(p.read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"{what} {p}: file not found") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"{what} {p}: invalid TOML: {e}") from None
+
+
 def _natural_key(s: str):
     return [(0, int(p), "") if p.isdigit() else (1, 0, p) for p in re.split(r"(\d+)", s) if p]
 

@@ -378,13 +378,9 @@ def load_sweep_config(path=None, sets: Sequence[str] = ()) -> SweepConfig:
     ``--set`` overrides."""
     doc = {}
     if path is not None:
-        p = Path(path)
-        try:
-            doc = tomllib.loads(p.read_text())
-        except FileNotFoundError:
-            raise ConfigError(f"sweep config {p}: file not found") from None
-        except tomllib.TOMLDecodeError as e:
-            raise ConfigError(f"sweep config {p}: invalid TOML: {e}") from None
+        from .io import read_toml
+
+        doc = read_toml(path, what="sweep config")
     return sweep_config_from_dict(apply_overrides(doc, sets), f"sweep config {path or '(defaults)'}")
 
 
