@@ -164,10 +164,6 @@ class MethodSpec:
     def settings(self):
         return self.paper if self.method == "paper" else self.lm
 
-    @property
-    def n_trace(self) -> int:
-        return (self.paper.max_iter if self.method == "paper" else self.lm.max_steps) + 1
-
 
 @dataclasses.dataclass(frozen=True)
 class RunOptions:
@@ -398,6 +394,8 @@ def config_identity(cfg: SweepConfig) -> dict:
     d = _plain(cfg)
     d.pop("run")
     d.pop("name")
+    for m in d["methods"]:  # a method depends on its own settings only
+        m.pop("lm" if m["method"] == "paper" else "paper")
     return d
 
 
@@ -521,7 +519,7 @@ _COLS = [
     ("n_devices", "i32", "devices the fit batch was sharded over"),
     ("backend", "str", "JAX backend (cpu, gpu, ...)"),
     ("process", "i32", "index of the process that computed the row"),
-    ("trace_err_mean_deg", "list", "mean finger-DOF error per iteration (T values, row 0 = the start)"),
+    ("trace_err_mean_deg", "list", "mean finger-DOF error per iteration (T values; empty when a stage failed)"),
     ("trace_err_max_deg", "list", "largest finger-DOF error per iteration"),
     ("trace_tip_mm", "list", "mean fingertip error per iteration (mm)"),
     ("trace_inside", "list", "inside rate per iteration (the paper's Fig. 14)"),
@@ -713,8 +711,8 @@ def _config_from_identity(d: dict) -> SweepConfig:
     from .fit.common import LMSettings, PaperSettings
     t = lambda x: tuple(x) if isinstance(x, list) else x  # noqa: E731
     mk = lambda cls, dd: cls(**{k: t(v) for k, v in dd.items()})  # noqa: E731
-    methods = tuple(MethodSpec(m["name"], m["method"], mk(PaperSettings, m["paper"]), mk(LMSettings, m["lm"]))
-                    for m in d["methods"])
+    methods = tuple(MethodSpec(m["name"], m["method"], mk(PaperSettings, m.get("paper", {})),
+                               mk(LMSettings, m.get("lm", {}))) for m in d["methods"])
     return SweepConfig(name=d.get("name", "sweep"), poses=mk(PoseSpec, d["poses"]), views=tuple(d["views"]),
                        degradations=tuple(mk(DegradationSpec, x) for x in d["degradations"]),
                        starts=tuple(mk(StartSpec, x) for x in d["starts"]), levels=tuple(d["levels"]),
@@ -1019,7 +1017,6 @@ def _row(cfg, ctx, k: RowKey, start, fit, nvox, t_sim, t_carve, t_field, t_comp,
     dg = cfg.degradations[k.deg]
     st = cfg.starts[k.start]
     truth = ctx.truth[k.pose]
-    T = ms.n_trace
     e0 = pose_errors(start, truth)
     row = {
         "row_id": row_id(cfg, k, ctx.names), "row_index": _row_index(cfg, k),
@@ -1040,8 +1037,8 @@ def _row(cfg, ctx, k: RowKey, start, fit, nvox, t_sim, t_carve, t_field, t_comp,
                     "err_mean_deg": nan, "err_max_deg": nan, "tip_mm": nan, "inside_rate": nan,
                     "iterations": 0, "ok": False, "status": "error", "error": err,
                     "t_fit_ms": 0.0, "t_total_ms": t_sim + t_carve + t_field, "batch_size": 1, "n_devices": 1,
-                    "trace_err_mean_deg": [nan] * T, "trace_err_max_deg": [nan] * T, "trace_tip_mm": [nan] * T,
-                    "trace_inside": [nan] * T, "trace_cost": [nan] * T, "trace_err_dof_deg": None})
+                    "trace_err_mean_deg": [], "trace_err_max_deg": [], "trace_tip_mm": [],
+                    "trace_inside": [], "trace_cost": [], "trace_err_dof_deg": None})
         return row
     pose, tp, tc, tr, it, ok, status, t_fit, bsz, ndev, t_comp = fit
     row["t_compile_ms"] += t_comp

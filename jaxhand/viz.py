@@ -151,7 +151,7 @@ def _per_method_traces(r, col, ylabel, title, ylim=None):
             ax.plot(x, mean, color=_COLORS[j % len(_COLORS)], label=f"L{lv} ({edge:g} mm)")
             if a.shape[0] > 1:
                 lo, hi = np.nanpercentile(a, [10, 90], axis=0)
-                ax.fill_between(x, lo, hi, color=_COLORS[j % len(_COLORS)], alpha=0.12, lw=0)
+                ax.fill_between(x, lo, hi, color=_COLORS[j % len(_COLORS)], alpha=0.06, lw=0)
         ax.set_title(f"{m}", fontsize=10)
         ax.set_xlabel("iteration")
         ax.grid(alpha=0.3)
