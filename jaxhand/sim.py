@@ -305,6 +305,23 @@ class Degradation:
     seed: int = 0
 
 
+def _displace_outline(m, noise_px: float, rng):
+    """The outline of a 0/255 mask moved along its normal by a smooth random displacement
+    (std ``noise_px``, clipped to 3 std, correlated over a few px). The mask is the zero
+    level set of its signed distance (px, > 0 inside) plus that displacement, so only
+    pixels within ``3 * noise_px`` of the outline can change: no specks far from the hand
+    (thresholding a blurred mask plus unbounded noise flips background pixels anywhere)."""
+    import cv2
+
+    inside = (m > 0).astype(np.uint8)
+    d_in = cv2.distanceTransform(inside, cv2.DIST_L2, 5)
+    d_out = cv2.distanceTransform(1 - inside, cv2.DIST_L2, 5)
+    sd = np.where(inside > 0, d_in - 0.5, 0.5 - d_out)
+    nf = cv2.GaussianBlur(rng.normal(0, 1, m.shape).astype(np.float32), (0, 0), 2.0)
+    nf = np.clip(nf / max(float(nf.std()), 1e-6), -3.0, 3.0) * noise_px
+    return ((sd + nf) > 0).astype(np.uint8) * 255
+
+
 def degrade(masks: np.ndarray, deg: Degradation, cameras: Sequence[Camera] | None = None):
     """Apply ``deg`` to masks (N, H, W); returns ``(masks, cameras)`` where the cameras are
     perturbed when ``calib_*`` is set (else returned as given)."""
@@ -318,11 +335,7 @@ def degrade(masks: np.ndarray, deg: Degradation, cameras: Sequence[Camera] | Non
     for m in np.asarray(masks):
         m = (m > 0).astype(np.uint8) * 255
         if deg.noise_px > 0:
-            # Smooth random field thresholded around the blurred mask: displaces the outline.
-            blur = cv2.GaussianBlur(m.astype(np.float32), (0, 0), max(deg.noise_px, 0.5))
-            nf = cv2.GaussianBlur(rng.normal(0, 1, m.shape).astype(np.float32), (0, 0), 2.0)
-            nf *= 127.0 * deg.noise_px / max(nf.std(), 1e-6) / 3.0
-            m = ((blur + nf) > 127.5).astype(np.uint8) * 255
+            m = _displace_outline(m, deg.noise_px, rng)
         if deg.morph_px != 0:
             k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * abs(deg.morph_px) + 1,) * 2)
             m = cv2.dilate(m, k) if deg.morph_px > 0 else cv2.erode(m, k)
