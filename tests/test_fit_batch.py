@@ -1,0 +1,110 @@
+"""``jaxhand.fit.fit_batch``: a batch of frames gives what fitting them one at a time with
+``fit_frame`` gives, in both modes, for both methods; one shape compiles once; bad input
+is refused by name.
+
+Level 8, 4 views and default settings, as the fit tests (one compiled fitter per method).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from jaxhand import FitError
+from jaxhand.carve import carve
+from jaxhand.field import build_field
+from jaxhand.fit import (BatchFitResult, FitSettings, LMSettings, PaperSettings, fit_batch, fit_frame,
+                         make_coverage)
+from jaxhand.fit import batch as fb
+from jaxhand.sim import base_pose, named_pose, render_silhouettes
+
+LEVEL = 8
+POSES = ("paper-mp10", "point")
+
+
+@pytest.fixture(scope="module")
+def frames(hand, cams4):
+    masks = [render_silhouettes(hand, named_pose(n), cams4) for n in POSES]
+    fields = [build_field(carve(m, cams4, level=LEVEL)) for m in masks]
+    covs = [make_coverage(m, cams4) for m in masks]
+    starts = np.stack([base_pose(), base_pose()])
+    starts[1, 6:] += 0.1  # two different starts
+    return masks, fields, covs, starts
+
+
+def _per_frame(hand, cams4, frames, settings):
+    masks, _, _, starts = frames
+    return [fit_frame(m, cams4, p0, settings, model=hand)[0] for m, p0 in zip(masks, starts)]
+
+
+def _check_same(batch: BatchFitResult, ref, atol=1e-4):
+    assert len(batch) == len(ref)
+    for i, (b, r) in enumerate(zip(batch.results(), ref)):
+        assert b.method == r.method and b.status == r.status and b.ok == r.ok, i
+        assert int(b.iterations) == int(r.iterations), i
+        assert np.asarray(b.trace_pose).shape == np.asarray(r.trace_pose).shape
+        np.testing.assert_allclose(np.asarray(b.pose), np.asarray(r.pose), atol=atol, rtol=0, err_msg=str(i))
+        np.testing.assert_allclose(np.asarray(b.trace_inside), np.asarray(r.trace_inside), atol=1e-6, err_msg=str(i))
+        np.testing.assert_allclose(np.asarray(b.trace_cost), np.asarray(r.trace_cost), rtol=1e-3,
+                                   atol=1e-3, err_msg=str(i))
+    np.testing.assert_allclose(np.asarray(batch.inside_rate), [float(r.inside_rate) for r in ref], atol=1e-6)
+    # The two frames really differ: the comparison is per frame, not of one frame twice.
+    assert not np.allclose(np.asarray(batch.pose[0]), np.asarray(batch.pose[1]))
+
+
+def test_vmap_paper_equals_fit_frame_and_compiles_once(hand, cams4, frames):
+    _, fields, _, starts = frames
+    ref = _per_frame(hand, cams4, frames, FitSettings(method="paper", level=LEVEL))
+    before = fb._TRACES["paper"]
+    # Padded to 3 (a copy of the last frame), the padding removed from the result.
+    out = fit_batch(hand, fields, starts, None, PaperSettings(), mode="vmap", devices=1, pad_to=3)
+    assert out.mode == "vmap" and out.batch_size == 3 and out.n_devices == 1 and out.method == "paper"
+    assert out.pose.shape == (2, 31) and out.trace_pose.shape == (2, 41, 31)
+    _check_same(out, ref)
+    traced = fb._TRACES["paper"]
+    assert traced == before + 1
+    again = fit_batch(hand, fields[::-1], starts[::-1].copy(), None, PaperSettings(), mode="vmap", devices=1, pad_to=3)
+    assert fb._TRACES["paper"] == traced  # same shapes: no new trace
+    np.testing.assert_allclose(np.asarray(again.pose[1]), np.asarray(out.pose[0]), atol=1e-5)  # frames swapped
+
+
+def test_vmap_lm_full_equals_fit_frame(hand, cams4, frames):
+    _, fields, covs, starts = frames
+    ref = _per_frame(hand, cams4, frames, FitSettings(method="lm", level=LEVEL))
+    out = fit_batch(hand, fields, starts, covs, FitSettings(method="lm", level=LEVEL), mode="vmap", devices=1)
+    assert out.method == "lm" and out.batch_size == 2
+    _check_same(out, ref)
+
+
+def test_loop_on_a_stacked_field_equals_fit_frame(hand, cams4, frames):
+    _, fields, covs, starts = frames
+    s = LMSettings(objective="paper")
+    ref = _per_frame(hand, cams4, frames, FitSettings(method="lm", level=LEVEL, lm=s))
+    stacked = fb._stack(fields)  # as build_field of a carve_batch model
+    out = fit_batch(hand, stacked, starts, None, s, mode="loop")
+    assert out.mode == "loop" and out.batch_size == 1 and out.n_devices == 1
+    _check_same(out, ref)
+    assert fb.auto_batch_mode("cpu") == "loop" and fb.auto_batch_mode("gpu") == "vmap"
+
+
+def test_bad_input_is_refused(hand, cams4, frames):
+    masks, fields, covs, starts = frames
+    with pytest.raises(FitError, match=r"init_poses must have shape \(2, 31\)"):
+        fit_batch(hand, fields, starts[:1], None, PaperSettings())
+    bad = starts.copy()
+    bad[1, 7] = np.nan
+    with pytest.raises(FitError, match=r"NaN/inf in frames \[1\]"):
+        fit_batch(hand, fields, bad, None, PaperSettings())
+    with pytest.raises(FitError, match="needs `coverages`"):
+        fit_batch(hand, fields, starts, None, LMSettings())
+    with pytest.raises(FitError, match="2 fields"):
+        fit_batch(hand, fields, starts, covs[:1], LMSettings())
+    with pytest.raises(FitError, match="stacked on a leading batch axis"):
+        fit_batch(hand, fields[0], starts[:1], None, PaperSettings())
+    other = build_field(carve(masks[0], cams4, level=6))
+    with pytest.raises(FitError, match="share one shape"):
+        fit_batch(hand, [fields[0], other], starts, None, PaperSettings())
+    with pytest.raises(FitError, match="mode must be one of"):
+        fit_batch(hand, fields, starts, None, PaperSettings(), mode="pmap")
+    with pytest.raises(FitError, match="settings must be"):
+        fit_batch(hand, fields, starts, None, "paper")
