@@ -890,96 +890,38 @@ def _carve_frames(masks_list, cams, level, cfg, mode, warm: _Warm, vkey, batch: 
     return fields, nvox, tc, tf, tk, errs
 
 
-def _status(done, ok):
-    return "nan" if not ok else ("converged" if done else "max_iter")
-
-
-@functools.lru_cache(maxsize=64)
-def _vmapped_fit(method: str, settings):
-    import jax
-    from .fit.lm import _lm_core
-    from .fit.paper import _paper_core
-
-    if method == "paper":
-        def one(model, field, p0, cov):
-            return _paper_core(model, field, p0, settings)
-    else:
-        def one(model, field, p0, cov):
-            return _lm_core(model, field, p0, cov, settings)
-    return jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0)))
-
-
 def _stack(trees):
     import jax
     import jax.numpy as jnp
     return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
 
 
-def _shard(tree, n_dev: int):
-    import jax
-    from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
-    if n_dev <= 1:
-        return tree
-    mesh = Mesh(np.array(jax.local_devices()[:n_dev]), ("batch",))
-    return jax.device_put(tree, NamedSharding(mesh, P("batch")))
-
-
-def _replicate(tree, n_dev: int):
-    import jax
-    from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
-    if n_dev <= 1:
-        return tree
-    mesh = Mesh(np.array(jax.local_devices()[:n_dev]), ("batch",))
-    return jax.device_put(tree, NamedSharding(mesh, P()))
-
-
-_MODELS: dict = {}
-
-
-def _replicated_model(model, n_dev):
-    key = (id(model), n_dev)
-    if key not in _MODELS:
-        _MODELS.clear()
-        _MODELS[key] = (model, _replicate(model, n_dev))  # the model kept alive: its id stays its own
-    return _MODELS[key][1]
-
-
 def _fit_frames(ms: MethodSpec, model, fields: _Fields, idx, starts, covs, mode, batch, n_dev, warm: _Warm, key):
-    """Fit frames ``idx`` of ``fields`` from ``starts``; per frame ``(pose, trace_pose,
-    trace_cost, trace_inside, iterations, ok, status, t_fit_ms, batch_size, n_devices,
-    t_compile_ms)`` as NumPy."""
-    from .fit.lm import fit_lm
-    from .fit.paper import fit_paper
+    """Fit frames ``idx`` of ``fields`` from ``starts`` by :func:`jaxhand.fit.fit_batch`;
+    per frame ``(pose, trace_pose, trace_cost, trace_inside, iterations, ok, status,
+    t_fit_ms, batch_size, n_devices, t_compile_ms)`` as NumPy. ``loop``: one call per frame
+    (timed per frame); ``vmap``: one call for the chunk, padded to ``batch`` frames (one
+    program per chunk size) and sharded over ``n_dev`` devices."""
+    from .fit.batch import fit_batch
     n = len(idx)
-    out = []
-    if mode == "loop" or n == 0:
-        for i, p0, cov in zip(idx, starts, covs):
-            f = fields.one(i)
-            if ms.method == "paper":
-                call = lambda: fit_paper(model, f, p0, ms.paper)  # noqa: E731
-            else:
-                call = lambda: fit_lm(model, f, p0, ms.lm, coverage=cov)  # noqa: E731
-            r, dt, comp = warm.timed(("fit", key), call)
-            out.append((np.asarray(r.pose), np.asarray(r.trace_pose), np.asarray(r.trace_cost),
-                        np.asarray(r.trace_inside), int(r.iterations), bool(r.ok), r.status, dt, 1, 1, comp))
-        return out
-    import jax.numpy as jnp
-    from .fit.lm import empty_coverage
-    # Pad to the fixed batch (a multiple of the devices) so every chunk reuses one program.
-    B = -(-max(batch, n) // n_dev) * n_dev
-    sel = list(range(n)) + [n - 1] * (B - n)
     need_cov = ms.method == "lm" and ms.lm.objective == "full" and ms.lm.w_cover > 0
-    F = _shard(fields.stacked([idx[j] for j in sel]), n_dev)
-    P0 = _shard(jnp.asarray(np.stack([starts[j] for j in sel]), jnp.float32), n_dev)
-    C = _shard(_stack([covs[j] if need_cov else empty_coverage(1) for j in sel]), n_dev)
-    M = _replicated_model(model, n_dev)
-    fn = _vmapped_fit(ms.method, ms.settings)
-    res, dt, comp = warm.timed(("vfit", key, B, n_dev), lambda: fn(M, F, P0, C))
-    n_dev = len(res[0].sharding.device_set)  # what the batch actually ran on
-    pose, tp, tc, tr, it, done, ok = (np.asarray(x) for x in res)
-    for i in range(n):
-        out.append((pose[i], tp[i], tc[i], tr[i], int(it[i]), bool(ok[i]), _status(bool(done[i]), bool(ok[i])),
-                    dt / n, B, n_dev, comp if i == 0 else 0.0))
+    if mode == "loop" or n == 0:
+        calls = [([fields.one(i)], np.asarray(p0)[None], [cov] if need_cov else None, 1)
+                 for i, p0, cov in zip(idx, starts, covs)]
+        wkey = ("fit", key)
+    else:
+        calls = [(fields.stacked(idx), np.stack(starts), list(covs) if need_cov else None, n)]
+        wkey = ("vfit", key, -(-max(batch, n) // n_dev) * n_dev, n_dev)
+    out = []
+    for F, P0, C, k in calls:
+        res, dt, comp = warm.timed(wkey, lambda: fit_batch(model, F, P0, C, ms.settings, mode=mode,
+                                                           devices=n_dev, pad_to=batch))
+        pose, tp, tc, tr, it, ok = (np.asarray(x) for x in (res.pose, res.trace_pose, res.trace_cost,
+                                                               res.trace_inside, res.iterations, res.ok))
+        status = res.status
+        for i in range(k):
+            out.append((pose[i], tp[i], tc[i], tr[i], int(it[i]), bool(ok[i]), status[i], dt / k,
+                        res.batch_size, res.n_devices, comp if i == 0 else 0.0))
     return out
 
 
