@@ -301,7 +301,7 @@ def skin_pose_jacobian(model: HandModel, pose, kin: Kinematics | None = None, ve
     WP = W.T[:, :, None] * P  # (B, V, 3)
     Q = jnp.einsum("db,bvi->dvi", model.downstream, WP)  # (31, V, 3)
     om = model.downstream @ W.T  # (31, V)
-    o, a = dof_frames(model, pose)
+    o, a = dof_frames(model, pose, kin)
     J = jnp.cross(a[:, None, :], Q - om[:, :, None] * o[:, None, :])
     nv = v.shape[0]
     Jt = jnp.broadcast_to(jnp.eye(3, dtype=v.dtype)[:, None, :], (3, nv, 3))
@@ -356,14 +356,15 @@ def fingertips(model: HandModel, pose) -> jnp.ndarray:
     return kin.origin[tb] + jnp.einsum("tij,tj->ti", kin.rot[tb], model.tip_offset)
 
 
-def dof_frames(model: HandModel, pose):
+def dof_frames(model: HandModel, pose, kin: Kinematics | None = None):
     """World origin (31, 3) and unit axis (31, 3) of every angle DOF's rotation (rows of
-    the wrist DOFs are the wrist origin and world x/y/z). Used by the literal torque."""
+    the wrist DOFs are the wrist origin and world x/y/z). Used by the literal torque.
+    ``kin``: the pose's :func:`forward_kinematics`, when the caller has it."""
     pose = jnp.asarray(pose)
     Rw = rotvec_to_matrix(pose[3:6])
     M = jnp.diag(model.mirror)
     A = Rw @ M
-    kin = forward_kinematics(model, pose)
+    kin = forward_kinematics(model, pose) if kin is None else kin
     orig = [jnp.zeros(3)] * N_DOF
     axes = [jnp.zeros(3)] * N_DOF
     for k in range(6):
