@@ -15,8 +15,8 @@ is fitted by every method.
 **Execution.** Frames are simulated and degraded once per (pose, views, degradation),
 carved once per level and fitted by every method and start. Frames of the same shapes go
 in chunks of ``run.batch``; per stage the chunk is either looped (one jitted call per
-frame) or batched (``carve_batch``, a ``vmap`` of the fit core), the fit batch sharded
-over the local devices with ``jax.sharding``. ``auto`` picks by backend, from
+frame) or batched (``carve_batch``; :func:`jaxhand.fit.fit_batch`, a ``vmap`` of the fit,
+sharded over the local devices with ``jax.sharding``). ``auto`` picks by backend, from
 ``benchmarks/sweep.py``: on a CPU a loop (the vmapped solve and ``carve_batch`` were
 slower there, see docs/sweeps.md), on an accelerator the batch.
 
