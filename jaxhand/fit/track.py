@@ -1,69 +1,209 @@
 """Tracking over a sequence: each frame starts from the previous result (warm start), a
-temporal smoothness term pulls toward it, and a lost track (inside rate or cost past a
-threshold, or a jump) is re-initialised by the multi-start solve."""
+temporal smoothness term pulls toward it, and a lost track is re-initialised.
+
+A warm-started frame is a short multi-hypothesis LM solve around the previous pose: the
+previous pose itself and every digit's flexion moved ``±curl`` of its range (the
+``LMSettings.starts`` machinery of :mod:`jaxhand.fit.lm`), solved in one batch for
+``hyp_steps`` steps; each digit keeps the hypothesis that explains its own data best, and
+the combination is polished for ``steps`` steps. A single start is not enough: between
+two frames of a closing hand the hull allows a finger to follow by flexing its MP joint
+instead of its PIP/DIP, and a single local solve takes that valley and drifts further
+every frame (docs/tracking.md has the measurements).
+
+A frame is *lost* when the fit ended in NaN, its inside rate fell below ``lost_inside``,
+its cost exceeded ``lost_cost`` times the running median of the tracked frames, or a
+finger joint jumped more than ``lost_jump_deg``. A lost frame (and the first one) is
+re-initialised by the full multi-start solve from flat fingers at the last wrist pose; if
+that is still lost, also from the voxel model's principal axes
+(:func:`jaxhand.fit.init.init_from_voxels`), keeping the lower cost.
+
+Carving and the distance field of the next frames run in a background thread while the
+current frame is fitted (``prefetch``), so the stages overlap where cores are free.
+"""
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
-from typing import Callable, Iterable
+import time
+from typing import Callable, Iterable, NamedTuple
 
+import jax
 import numpy as np
 
-from ..hand import HandModel
-from .api import FitSettings, fit_frame
-from .common import LMSettings
+from ..carve import carve
+from ..field import build_field
+from ..hand import HandModel, default_hand
+from .api import FitSettings
+from .common import FitResult, check_pose
+from .lm import fit_lm, make_coverage
 
-__all__ = ["TrackSettings", "track"]
+__all__ = ["TrackSettings", "TrackFrame", "track"]
 
 
 @dataclasses.dataclass(frozen=True)
 class TrackSettings:
     """``smooth``: weight of the temporal term (per degree of change from the previous
-    frame; it replaces the start prior); ``steps``: LM steps per warm-started frame;
+    frame, scaled like the LM start prior, which it replaces); ``curl``: the per-digit
+    hypotheses move every flexion DOF ``±curl`` of its upper limit (0: a single start);
+    ``hyp_steps``: LM steps of each hypothesis; ``steps``: LM steps of the polish;
     ``lost_inside``: a frame whose inside rate falls below this is lost; ``lost_cost``: or
-    whose final cost exceeds this multiple of the running median; ``lost_jump_deg``: or
-    whose largest joint change exceeds this; ``free_wrist``: fit the wrist too (on by
-    default: a tracked hand moves)."""
+    whose final cost exceeds this multiple of the running median (over the last 20
+    tracked frames, once 3 are known); ``lost_jump_deg``: or whose largest finger joint
+    change exceeds this; ``free_wrist``: fit the wrist too (on by default: a tracked hand
+    moves); ``prefetch``: frames carved ahead in a background thread (0: none)."""
 
     smooth: float = 0.1
-    steps: int = 10
-    lost_inside: float = 0.97
+    curl: float = 0.12
+    hyp_steps: int = 2
+    steps: int = 2
+    lost_inside: float = 0.9
     lost_cost: float = 4.0
-    lost_jump_deg: float = 35.0
+    lost_jump_deg: float = 45.0
     free_wrist: bool = True
+    prefetch: int = 1
+
+    def __post_init__(self):
+        from ..errors import FitError
+
+        if self.steps < 1 or self.hyp_steps < 1:
+            raise FitError(f"TrackSettings: steps and hyp_steps must be >= 1, got {self.steps}, {self.hyp_steps}")
+        if not (0.0 <= self.curl < 1.0):
+            raise FitError(f"TrackSettings.curl must be in [0, 1), got {self.curl}")
+        if self.prefetch < 0:
+            raise FitError(f"TrackSettings.prefetch must be >= 0, got {self.prefetch}")
+
+
+class TrackFrame(NamedTuple):
+    """One tracked frame: ``name``, the ``result`` (:class:`FitResult`, ``time_ms`` per
+    stage), ``reinitialised`` (the full solve ran: first frame or lost track) and
+    ``reason`` (why the warm fit was judged lost: ``"first"``, ``"nan"``, ``"inside"``,
+    ``"cost"``, ``"jump"``; empty when tracked)."""
+
+    name: str
+    result: FitResult
+    reinitialised: bool
+    reason: str
+
+
+def _ms(t0):
+    return (time.perf_counter() - t0) * 1000.0
+
+
+class _Prepared(NamedTuple):
+    name: str
+    masks: np.ndarray
+    vm: object
+    field: object
+    times: dict
+
+
+def _prepare(item, cameras, settings: FitSettings) -> _Prepared:
+    name, masks, *rest = item
+    t_sil = float(rest[0]) if rest else 0.0
+    masks = np.asarray(masks)
+    t0 = time.perf_counter()
+    vm = carve(masks, cameras, level=settings.level, center=settings.center, size=settings.size)
+    jax.block_until_ready(vm)
+    t_carve = _ms(t0)
+    t0 = time.perf_counter()
+    field = build_field(vm)
+    jax.block_until_ready(field)
+    return _Prepared(name, masks, vm, field, {"silhouettes": t_sil, "carve": t_carve, "field": _ms(t0)})
+
+
+def _prepared_frames(frames, cameras, settings, ahead: int):
+    """The frames carved and with their fields, in order; ``ahead`` frames are prepared in
+    one background thread while the caller fits (the iterable is consumed in that thread)."""
+    it = iter(frames)
+    if ahead <= 0:
+        for item in it:
+            yield _prepare(item, cameras, settings)
+        return
+    done = object()
+
+    def nxt():
+        item = next(it, done)
+        return done if item is done else _prepare(item, cameras, settings)
+
+    with concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="jaxhand-track") as ex:
+        queue = [ex.submit(nxt) for _ in range(ahead)]
+        while True:
+            p = queue.pop(0).result()
+            if p is done:
+                return
+            queue.append(ex.submit(nxt))
+            yield p
 
 
 def track(frames: Iterable, cameras, init_pose, settings: FitSettings = FitSettings(),
           tsettings: TrackSettings = TrackSettings(), *, model: HandModel | None = None,
-          on_frame: Callable | None = None):
-    """Fit ``frames`` (an iterable of ``(name, masks)``) in order. The first frame (and
-    every lost one) is fitted with ``settings`` (its multi-start LM) from ``init_pose`` or
-    the last good pose; the others warm-start from the previous pose with a single start.
-    Returns a list of ``(name, FitResult, reinitialised: bool)``."""
-    lm_full = dataclasses.replace(settings.lm, freeze_wrist=not tsettings.free_wrist)
-    lm_warm = dataclasses.replace(lm_full, starts=(0.0,), max_steps=tsettings.steps,
-                                  w_prior=tsettings.smooth)
-    full = dataclasses.replace(settings, method="lm", lm=lm_full)
-    warm = dataclasses.replace(settings, method="lm", lm=lm_warm)
-    out, prev, costs = [], None, []
-    for name, masks in frames:
-        reinit = prev is None
-        if not reinit:
-            res, _ = fit_frame(masks, cameras, prev, warm, model=model)
-            cost = float(res.trace_cost[-1])
-            jump = np.degrees(np.abs(np.asarray(res.pose)[6:] - prev[6:])).max()
-            lost = (not res.ok or float(res.inside_rate) < tsettings.lost_inside
-                    or (len(costs) >= 3 and cost > tsettings.lost_cost * np.median(costs[-20:]))
-                    or jump > tsettings.lost_jump_deg)
-            if lost:
-                reinit = True
-        if reinit:
-            start = np.asarray(init_pose if prev is None else prev, np.float32)
-            res, _ = fit_frame(masks, cameras, start, full, model=model)
+          on_frame: Callable[[TrackFrame], None] | None = None) -> list[TrackFrame]:
+    """Fit ``frames`` in order: an iterable of ``(name, masks)`` or ``(name, masks,
+    silhouettes_ms)``, masks (N, H, W) per frame. The first frame (and every lost one) is
+    fitted with the full multi-start LM of ``settings.lm`` from ``init_pose`` (31,) (later:
+    flat fingers at the last wrist pose); the others warm-start from the previous pose
+    (see the module). Always the ``lm`` method. Returns one :class:`TrackFrame` per frame;
+    ``on_frame`` is called with each as soon as it is fitted."""
+    model = model or default_hand()
+    pose0 = np.asarray(check_pose(init_pose, "init_pose"), np.float32)
+    ts = tsettings
+    lm_full = dataclasses.replace(settings.lm, freeze_wrist=not ts.free_wrist)
+    starts = (0.0, ts.curl, -ts.curl) if ts.curl > 0 else (0.0,)
+    lm_warm = dataclasses.replace(lm_full, starts=starts, start_steps=ts.hyp_steps, max_steps=ts.steps,
+                                  w_prior=ts.smooth)
+    need_cov = settings.lm.objective == "full" and settings.lm.w_cover > 0
+    out: list[TrackFrame] = []
+    prev, costs = None, []
+    for p in _prepared_frames(frames, cameras, settings, ts.prefetch):
+        t0 = time.perf_counter()
+        cov = make_coverage(p.masks, cameras, settings.center) if need_cov else None
+        reason = "first" if prev is None else ""
+        if prev is not None:
+            res = fit_lm(model, p.field, prev, lm_warm, coverage=cov)
+            reason = _lost(res, prev, costs, ts)
+        if reason:
+            res = _reinit(model, p, prev, pose0, lm_full, cov, ts)
         else:
-            costs.append(cost)
+            costs.append(float(res.trace_cost[-1]))
+        jax.block_until_ready(res.pose)
+        times = dict(p.times, fit=_ms(t0))
+        times["total"] = sum(times.values())
+        res = dataclasses.replace(res, time_ms=times)
         prev = np.asarray(res.pose, np.float32)
-        out.append((name, res, reinit))
+        frame = TrackFrame(p.name, res, bool(reason), reason)
+        out.append(frame)
         if on_frame is not None:
-            on_frame(name, res, reinit)
+            on_frame(frame)
     return out
+
+
+def _lost(res: FitResult, prev, costs, ts: TrackSettings) -> str:
+    if not res.ok:
+        return "nan"
+    if float(res.inside_rate) < ts.lost_inside:
+        return "inside"
+    if len(costs) >= 3 and float(res.trace_cost[-1]) > ts.lost_cost * float(np.median(costs[-20:])):
+        return "cost"
+    if np.degrees(np.abs(np.asarray(res.pose)[6:] - prev[6:])).max() > ts.lost_jump_deg:
+        return "jump"
+    return ""
+
+
+def _reinit(model, p: _Prepared, prev, pose0, lm_full, cov, ts: TrackSettings) -> FitResult:
+    """The full multi-start solve from flat fingers at the last wrist pose (``pose0`` on
+    the first frame); if still below ``lost_inside``, also from the voxel model."""
+    if prev is None:
+        start = pose0
+    else:
+        start = np.zeros_like(prev)
+        start[:6] = prev[:6]
+    res = fit_lm(model, p.field, start, lm_full, coverage=cov)
+    if prev is not None and (not res.ok or float(res.inside_rate) < ts.lost_inside) and ts.free_wrist:
+        from .init import init_from_voxels
+
+        alt = fit_lm(model, p.field, init_from_voxels(p.vm, model, p.field, lm_full, coverage=cov),
+                     lm_full, coverage=cov)
+        if alt.ok and (not res.ok or float(alt.trace_cost[-1]) < float(res.trace_cost[-1])):
+            res = alt
+    return res
