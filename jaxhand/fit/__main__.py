@@ -196,9 +196,9 @@ def _run_track(args, model, cams, frames, load, init, fs, out, known_base) -> in
 
     def gen():
         for fr in frames:
-            m, t, _ = load(fr)
+            m, t, t_sil = load(fr)
             truths[fr] = t
-            yield fr, m
+            yield fr, m, t_sil
 
     if init is None:
         if args.capture:
@@ -210,34 +210,36 @@ def _run_track(args, model, cams, frames, load, init, fs, out, known_base) -> in
     if not args.quiet:
         from tqdm import tqdm
         bar = tqdm(total=len(frames), unit="frame")
-    t0 = time.perf_counter()
     stamps = []
 
-    def on_frame(name, res, reinit):
+    def on_frame(f):
         stamps.append(time.perf_counter())
         if bar is not None:
             bar.update(1)
 
-    results = track(gen(), cams, init, fs, TrackSettings(smooth=args.smooth, free_wrist=not known_base or True),
-                    model=model, on_frame=on_frame)
+    # A tracked hand moves: the wrist is always fitted.
+    results = track(gen(), cams, init, fs, TrackSettings(smooth=args.smooth), model=model, on_frame=on_frame)
     if bar is not None:
         bar.close()
-    n_re = 0
     errs = []
-    for fr, res, reinit in results:
-        doc = _result_doc(model, res, truths.get(fr), fr, fs)
-        doc["reinitialised"] = bool(reinit)
-        n_re += bool(reinit)
+    for f in results:
+        doc = _result_doc(model, f.result, truths.get(f.name), f.name, fs)
+        doc["reinitialised"] = f.reinitialised
+        doc["lost_reason"] = f.reason
         if "errors" in doc:
             errs.append(doc["errors"]["mean_deg"])
-        jio.write_json_atomic(out / f"{fr}.json", doc)
+        jio.write_json_atomic(out / f"{f.name}.json", doc)
     if not args.quiet:
-        steady = np.diff(stamps[1:]) if len(stamps) > 2 else np.array([time.perf_counter() - t0])
-        print(f"tracked {len(results)} frames: {1.0 / np.median(steady):.1f} frames/s after the first "
-              f"(median {np.median(steady) * 1000:.1f} ms/frame), {n_re} (re)initialisation(s)"
+        n_re = sum(f.reinitialised for f in results)
+        if len(stamps) > 2:
+            fps = (len(stamps) - 2) / (stamps[-1] - stamps[1])
+            rate = f"{fps:.1f} frames/s after the first two (which compile)"
+        else:
+            rate = "too few frames for a rate"
+        print(f"tracked {len(results)} frames: {rate}, {n_re} (re)initialisation(s)"
               + (f", mean joint error {np.mean(errs):.2f} deg" if errs else ""))
         print(f"wrote {len(results)} result file(s) to {out}/")
-    return 0 if all(r.ok for _, r, _ in results) else 1
+    return 0 if all(f.result.ok for f in results) else 1
 
 
 def _init_capture(model, masks, cams, fs):
