@@ -162,3 +162,55 @@ def test_cli_errors_and_module_entry(tmp_path, capsys):
     r = subprocess.run([sys.executable, "-m", "jaxhand.calibrate", "--help"], capture_output=True, text=True)
     assert r.returncode == 0 and "--make-example" in r.stdout
     assert isinstance(CameraError("x"), JaxhandError)
+
+
+def _occupancy_agreement(a, b):
+    """IoU of two dense occupancies and the fraction of voxels where they differ."""
+    inter = np.logical_and(a, b).sum()
+    union = np.logical_or(a, b).sum()
+    return inter / union, np.logical_xor(a, b).mean()
+
+
+def test_carving_with_recovered_cameras_matches_true(example):
+    """Hand silhouettes rendered through the true (distorted) cameras, carved with the
+    recovered cameras and with the true ones, at 2 mm voxels: the voxel models agree to
+    IoU >= 0.99 (measured 0.998: a recovered rig reprojects within 0.5 px, a fraction of a
+    voxel's footprint, so only border voxels may flip). A rig with one camera turned 0.5
+    deg fails the same bound (IoU ~0.79), so the bound measures calibration quality."""
+    from jaxhand.camera import make_camera, rig
+    from jaxhand.carve import carve
+    from jaxhand.hand import default_hand
+    from jaxhand.hand.model import matrix_to_rotvec, rotvec_to_matrix
+    from jaxhand.sim import named_pose, render_silhouettes
+
+    true = io._parse_cameras_doc(json.loads(example["true_cameras"].read_text()), "truth")[0]
+    est = C.calibrate_rig(example["det"], example["sizes"], BOARD, camera_names=example["names"]).cameras
+    est = [{c.name: c for c in est}[c.name] for c in true]
+    # The truth is expressed in the first board pose; the rig preset's world (where the
+    # sim's poses live) maps to it by X_b = R0^T (X_w - t0), found from any camera.
+    c_w, c_b = rig("4view")[0], true[0]
+    R0 = np.asarray(c_w.R, np.float64).T @ np.asarray(c_b.R, np.float64)
+    t0 = np.asarray(c_w.R, np.float64).T @ (np.asarray(c_b.t, np.float64) - np.asarray(c_w.t, np.float64))
+    hand = default_hand()
+    pose = named_pose("pinch").astype(np.float64)
+    pose[3:6] = matrix_to_rotvec(R0.T @ np.asarray(rotvec_to_matrix(np.asarray(pose[3:6], np.float32)), np.float64))
+    pose[0:3] = R0.T @ (pose[0:3] - t0)
+    center = tuple(R0.T @ (np.zeros(3) - t0))
+    masks = render_silhouettes(hand, pose.astype(np.float32), true)
+    assert all(m.sum() > 2000 for m in masks)  # the hand is well inside every view
+
+    def occ(cams):
+        return carve(masks, cams, level=7, center=center, size=256.0).occupancy()
+
+    o_true = occ(true)
+    assert o_true.sum() > 20000  # ~2 mm voxels of a hand: the comparison is not vacuous
+    iou, diff = _occupancy_agreement(occ(est), o_true)
+    assert iou >= 0.99, (iou, diff)
+    bad = list(est)
+    c = bad[1]
+    turn = np.asarray(rotvec_to_matrix(np.asarray([0.0, np.radians(0.5), 0.0], np.float32)), np.float64)
+    bad[1] = make_camera(c.K, turn @ np.asarray(c.R, np.float64), turn @ np.asarray(c.t, np.float64),
+                         dist=c.dist, name=c.name, width=c.width, height=c.height)
+    iou_bad, _ = _occupancy_agreement(occ(bad), o_true)
+    assert iou_bad < 0.99, iou_bad
+    print(f"IoU recovered {iou:.4f} (voxels differing {diff:.2e}), one camera turned 0.5 deg {iou_bad:.4f}")
