@@ -217,8 +217,10 @@ def _run_track(args, model, cams, frames, load, init, fs, out, known_base) -> in
         if bar is not None:
             bar.update(1)
 
-    # A tracked hand moves: the wrist is always fitted.
-    results = track(gen(), cams, init, fs, TrackSettings(smooth=args.smooth), model=model, on_frame=on_frame)
+    # As for single frames: the wrist is fitted unless --init gives a known base (and no
+    # --free-wrist); a hand that moves needs --free-wrist.
+    results = track(gen(), cams, init, fs, TrackSettings(smooth=args.smooth, free_wrist=not known_base),
+                    model=model, on_frame=on_frame)
     if bar is not None:
         bar.close()
     errs = []

@@ -1,0 +1,105 @@
+"""Tracking over a sequence: warm-started accuracy against cold fitting, lost-track
+re-initialisation on an injected frame, and the ``--track`` CLI.
+
+The motion closes the hand from flat to a fist in 10 frames (PIP up to ~12 deg a frame),
+the motion on which a single-start warm fit drifts (its error grew past 15 deg); the wrist
+is fixed, so the fits run with the wrist frozen and share the fit tests' level-8 compile
+of the full solve (default settings)."""
+
+import json
+
+import numpy as np
+import pytest
+
+from jaxhand import io as jio
+from jaxhand.errors import FitError
+from jaxhand.fit import FitSettings, fit_frame, pose_errors
+from jaxhand.fit.track import TrackSettings, track
+from jaxhand.sim import make_truth, named_pose, render_silhouettes, sequence_poses
+
+LEVEL = 8  # as tests/test_fit.py: one compile of each solve for the whole suite
+N = 10
+TS = TrackSettings(free_wrist=False)
+
+
+@pytest.fixture(scope="module")
+def seq(hand, cams4):
+    P = sequence_poses(N, keys=("flat", "fist"), n_random=0, wrist_mm=0.0)
+    masks = [render_silhouettes(hand, p, cams4) for p in P]
+    start = P[0].copy()
+    start[6:] = 0.0  # flat fingers at the (known) wrist
+    return P, masks, start
+
+
+@pytest.fixture(scope="module")
+def tracked(seq, hand, cams4):
+    P, masks, start = seq
+    return track([(f"{k:02d}", m) for k, m in enumerate(masks)], cams4, start, FitSettings(level=LEVEL), TS,
+                 model=hand)
+
+
+def _mean_err(poses, truth):
+    return np.asarray(pose_errors(np.asarray(poses), np.asarray(truth))["mean_deg"])
+
+
+def test_tracking_accuracy_and_cold_fitting(seq, tracked, hand, cams4):
+    P, masks, start = seq
+    assert [f.name for f in tracked] == [f"{k:02d}" for k in range(N)]
+    assert tracked[0].reinitialised and tracked[0].reason == "first"
+    assert not any(f.reinitialised for f in tracked[1:]), [f.reason for f in tracked]
+    err = _mean_err(np.stack([f.result.pose for f in tracked]), P)
+    assert err.mean() < 4.5 and err.max() < 7.5, err  # measured 3.8, 6.2; single start: 5.0, 9.0
+    # cold fitting of the last frames (the fist, where cold fits are hardest)
+    cold = [fit_frame(masks[k], cams4, start, FitSettings(level=LEVEL), model=hand)[0].pose for k in (7, 9)]
+    cold_err = _mean_err(np.stack(cold), P[[7, 9]])
+    assert err[[7, 9]].mean() <= cold_err.mean() + 1.0, (err[[7, 9]], cold_err)
+    for f in tracked:
+        t = f.result.time_ms
+        assert set(t) == {"silhouettes", "carve", "field", "fit", "total"}
+        assert t["total"] >= t["fit"] > 0
+
+
+def test_lost_track_reinitialises(seq, hand, cams4):
+    """A frame of another pose in the middle: the warm fit cannot reach it, the frame is
+    judged lost and re-initialised to that pose; the track then comes back."""
+    P, masks, start = seq
+    other = named_pose("victory")
+    frames = [(f"{k:02d}", m) for k, m in enumerate(masks[:7])]
+    frames[5] = ("05", render_silhouettes(hand, other, cams4))
+    out = track(frames, cams4, start, FitSettings(level=LEVEL), TS, model=hand)
+    re = [f.name for f in out if f.reinitialised]
+    assert "05" in re and out[5].reason in ("inside", "cost", "jump"), [(f.name, f.reason) for f in out]
+    assert set(re) <= {"00", "05", "06"}, re
+    assert _mean_err(out[5].result.pose, other) < 8.0
+    assert _mean_err(out[6].result.pose, P[6]) < 8.0
+
+
+def test_track_settings_errors():
+    with pytest.raises(FitError, match="curl"):
+        TrackSettings(curl=1.5)
+    with pytest.raises(FitError, match="steps"):
+        TrackSettings(steps=0)
+
+
+def test_cli_track_writes_per_frame_json(seq, hand, cams4, tmp_path, capsys):
+    from jaxhand.fit.__main__ import main
+
+    P, masks, start = seq
+    names = [f"{k:06d}" for k in range(4)]
+    truth = {n: make_truth(hand, P[k]) for k, n in enumerate(names)}
+    jio.write_capture(tmp_path / "seq", cams4, {n: masks[k] for k, n in enumerate(names)},
+                      truth={"pose_units": {"angles": "deg", "lengths": "mm"},
+                             "frames": {n: {"pose": t["pose"], "fingertips_mm": t["fingertips_mm"]}
+                                        for n, t in truth.items()}})
+    init = tmp_path / "init.json"
+    init.write_text(json.dumps({"pose": jio.pose_to_dict(start.astype(np.float64))}))
+    rc = main(["--capture", str(tmp_path / "seq"), "--track", "--level", str(LEVEL), "--init", str(init),
+               "--out", str(tmp_path / "out")])
+    printed = capsys.readouterr().out
+    assert rc == 0 and "tracked 4 frames" in printed and "(re)initialisation" in printed
+    for k, n in enumerate(names):
+        doc = json.loads((tmp_path / "out" / f"{n}.json").read_text())
+        assert doc["frame"] == n and doc["reinitialised"] == (k == 0)
+        assert doc["lost_reason"] == ("first" if k == 0 else "")
+        assert doc["errors"]["mean_deg"] < 5.0
+        assert set(doc["time_ms"]) >= {"carve", "field", "fit", "total"}
