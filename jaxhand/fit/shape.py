@@ -1,0 +1,399 @@
+"""Per-user hand shape: estimate a :class:`~jaxhand.hand.profile.HandProfile` (global
+scale, palm width, bone lengths) jointly with the poses of a few frames.
+
+The paper's modelling error is the gap between the model's hand and the user's. Here the
+shape parameters (:class:`~jaxhand.hand.profile.ShapeParams`: log factors) and the
+frames' poses are one nonlinear least-squares problem, solved by ``optimistix``
+Levenberg-Marquardt through the differentiable template deformation
+:func:`~jaxhand.hand.profile.reshape` and the one skinning function. Per frame the
+residuals are measured on the silhouettes themselves (pixel-exact, finer than any
+voxel):
+
+* silhouette: for every surface vertex and view, how far (mm at the workspace) its
+  projection falls outside the mask (beyond a one-pixel slack): a hand's every point
+  projects inside every silhouette, so the model may not be larger than the hand;
+* coverage: for ``n_contour`` samples of each mask's outline, the offset (mm, robustly
+  capped) of the nearest projected vertex across the outline, and a quarter of its offset
+  along it (vertices are mm apart along a finger): the silhouette must be explained, so
+  the model may not be smaller either;
+* the pose terms of the ``lm`` fitter: joint limits, a weak pull toward the start pose,
+  the DIP-PIP coupling;
+
+and once: a weak prior on the length factors relative to the scale (per percent), which
+settles what the views leave open. The length parameters are grouped
+(``ShapeSettings.segments``): ``"digit"`` -- one factor for the four metacarpals and one
+per digit, what an open hand determines (its straight fingers show their lengths, not
+where their joints are); ``"phalanx"`` -- one per bone, for captures with bent fingers.
+
+``rounds`` > 1 alternates the joint solve with the ordinary multi-start pose fit
+(:func:`~jaxhand.fit.api.fit_frame`) on the current shape, which re-seeds the poses of
+frames with bent fingers.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import time
+from typing import Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import numpy as np
+import optimistix as optx
+
+from ..camera import Camera, project
+from ..errors import FitError
+from ..hand import DOF_INDEX, FINGERS, N_DOF, HandModel, skin
+from ..hand.profile import LENGTH_BONES, N_LENGTH, HandProfile, ShapeParams, hand_dims, reshape
+from .common import check_pose
+
+__all__ = ["ShapeSettings", "ShapeResult", "calibrate_shape", "shape_groups", "SEGMENT_MODES"]
+
+SEGMENT_MODES = ("digit", "phalanx")
+_DEG = 180.0 / math.pi
+_PIP = tuple(DOF_INDEX[f"{f}_pip_flex"] for f in FINGERS)
+_DIP = tuple(DOF_INDEX[f"{f}_dip_flex"] for f in FINGERS)
+#: Every ``_STRIDE``-th vertex is a candidate nearest vertex of a contour sample.
+_STRIDE = 1
+#: Weight of a contour sample's offset along the contour relative to across it: vertices
+#: are a few mm apart along a finger, so only the offset across the outline is a misfit.
+_TANGENTIAL = 0.25
+#: Pixels (from a hand pixel centre) a projected vertex may lie outside its mask for free.
+_SIL_SLACK = 1.0
+
+
+@dataclasses.dataclass(frozen=True)
+class ShapeSettings:
+    """Settings of :func:`calibrate_shape` (mm and degrees at this edge).
+
+    ``segments``: ``"digit"`` or ``"phalanx"`` (see the module); ``fit_width``: estimate
+    the palm-width factor; ``rounds``: joint solves (between two, a multi-start pose fit
+    on the current shape); ``steps``: LM steps per joint solve (static); ``n_contour``:
+    contour samples per view; ``w_sil``, ``w_cover`` (per mm), ``cover_cap_mm``: the
+    silhouette and coverage terms; ``w_limit``, ``w_prior``, ``w_couple`` (per degree):
+    the pose terms of the ``lm`` fitter; ``w_shape``: the length factors' prior (per
+    percent away from the scale); ``free_wrist``: fit the wrist's 6 DOF (default; off
+    when the hand base is known).
+    """
+
+    segments: str = "digit"
+    fit_width: bool = True
+    rounds: int = 1
+    steps: int = 40
+    n_contour: int = 256
+    w_sil: float = 1.0
+    w_cover: float = 0.5
+    cover_cap_mm: float = 12.0
+    w_limit: float = 3.0
+    w_prior: float = 0.05
+    w_couple: float = 0.3
+    w_shape: float = 0.05
+    free_wrist: bool = True
+    rtol: float = 1e-5
+    atol: float = 1e-5
+
+    def __post_init__(self):
+        if self.segments not in SEGMENT_MODES:
+            raise FitError(f"ShapeSettings.segments must be one of {SEGMENT_MODES}, got {self.segments!r}")
+        if self.rounds < 1 or self.steps < 1 or self.n_contour < 8:
+            raise FitError(f"ShapeSettings: rounds and steps must be >= 1 and n_contour >= 8, got "
+                           f"{self.rounds}, {self.steps}, {self.n_contour}")
+
+
+def shape_groups(segments: str) -> tuple[tuple[str, tuple[str, ...]], ...]:
+    """The length-parameter groups: ``(name, bones)`` pairs; a group's factor multiplies
+    every bone in it."""
+    if segments == "digit":
+        return ((("metacarpals", tuple(f"{f}_meta" for f in FINGERS)),
+                 ("thumb", ("thumb_meta", "thumb_prox", "thumb_dist")))
+                + tuple((f, (f"{f}_prox", f"{f}_mid", f"{f}_dist")) for f in FINGERS))
+    if segments == "phalanx":
+        return tuple((n, (n,)) for n in LENGTH_BONES)
+    raise FitError(f"unknown segments mode {segments!r}; expected one of {SEGMENT_MODES}")
+
+
+def _group_matrix(segments: str) -> np.ndarray:
+    """(19, G) 0/1: bone k belongs to group g."""
+    groups = shape_groups(segments)
+    G = np.zeros((N_LENGTH, len(groups)), np.float32)
+    for g, (_, bones) in enumerate(groups):
+        for b in bones:
+            G[LENGTH_BONES.index(b), g] = 1.0
+    return G
+
+
+@dataclasses.dataclass(frozen=True)
+class ShapeResult:
+    """What :func:`calibrate_shape` found: ``profile`` (write it with
+    :func:`~jaxhand.hand.profile.save_profile`), ``model`` (its :class:`HandModel`),
+    ``poses`` (F, 31) per frame, ``dims`` (:func:`~jaxhand.hand.profile.hand_dims` of the
+    model), ``cost`` per joint solve (start, end), ``steps`` LM steps taken per joint
+    solve, ``inside`` the fraction of projected vertices inside every mask per frame,
+    ``time_s`` wall time."""
+
+    profile: HandProfile
+    model: HandModel
+    poses: np.ndarray
+    dims: dict
+    cost: list
+    steps: list
+    inside: np.ndarray
+    time_s: float
+
+
+# --------------------------------------------------------------------------- frame data
+
+
+class _Frames(eqx.Module):
+    """Stacked silhouette data of F frames seen by N cameras."""
+
+    K: jnp.ndarray  # (N, 3, 3)
+    dist: jnp.ndarray  # (N, 5)
+    R: jnp.ndarray  # (N, 3, 3)
+    t: jnp.ndarray  # (N, 3)
+    dt: jnp.ndarray  # (F, N, H, W) px outside each mask (0 inside)
+    contour: jnp.ndarray  # (F, N, n_contour, 2) px
+    normal: jnp.ndarray  # (F, N, n_contour, 2) the outline's outward unit normal there
+    mm_per_px: jnp.ndarray  # (N,)
+
+
+def _outside_dt(mask) -> np.ndarray:
+    """Per pixel the distance (px) from its centre to the nearest hand pixel centre, less
+    ``_SIL_SLACK``, 0 inside: a surface point on the outline (between a hand and a
+    background pixel, or at a corner of the outline that covers no pixel centre) reads 0."""
+    import cv2
+
+    m = (np.asarray(mask) > 0)
+    d = cv2.distanceTransform((~m).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    return np.maximum(d - _SIL_SLACK, 0.0).astype(np.float32)
+
+
+def _contour_normals(mask, pts) -> np.ndarray:
+    """Outward unit normals (P, 2) of a mask's outline at ``pts`` (P, 2) px: the
+    gradient of its smoothed signed distance."""
+    import cv2
+
+    m = (np.asarray(mask) > 0).astype(np.uint8)
+    sd = (cv2.distanceTransform(1 - m, cv2.DIST_L2, 5) - cv2.distanceTransform(m, cv2.DIST_L2, 5))
+    sd = cv2.GaussianBlur(sd.astype(np.float32), (0, 0), 1.5)
+    gy, gx = np.gradient(sd)
+    x = np.clip(np.round(pts[:, 0]).astype(int), 0, m.shape[1] - 1)
+    y = np.clip(np.round(pts[:, 1]).astype(int), 0, m.shape[0] - 1)
+    n = np.stack([gx[y, x], gy[y, x]], -1)
+    return (n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-6)).astype(np.float32)
+
+
+def _frames_data(masks_list, cameras, n_contour, center) -> _Frames:
+    from .lm import contour_samples
+
+    dts, cts, nts = [], [], []
+    for f, masks in enumerate(masks_list):
+        masks = np.asarray(masks)
+        if masks.ndim != 3 or masks.shape[0] != len(cameras):
+            raise FitError(f"calibrate_shape: frame {f}: masks must be (N, H, W) with N = {len(cameras)} "
+                           f"cameras, got shape {masks.shape}")
+        for n, (m, cam) in enumerate(zip(masks, cameras)):
+            if not np.any(m):
+                raise FitError(f"calibrate_shape: frame {f}, camera {getattr(cam, 'name', n)!r}: the mask is empty")
+        dts.append(np.stack([_outside_dt(m) for m in masks]))
+        pts = np.stack([contour_samples(m, n_contour) for m in masks])
+        nrm = np.stack([_contour_normals(m, c) for m, c in zip(masks, pts)])
+        # Contour pixels are hand pixels: the outline runs half a pixel further out.
+        cts.append(pts + 0.5 * nrm)
+        nts.append(nrm)
+    if len({d.shape for d in dts}) != 1:
+        raise FitError("calibrate_shape: every frame's masks must have the same size")
+    c = np.asarray(center, np.float64)
+    mmpp = [max(float((np.asarray(cam.R, np.float64) @ c + np.asarray(cam.t, np.float64))[2]), 1.0)
+            / float(cam.K[0, 0]) for cam in cameras]
+    st = lambda f: jnp.stack([jnp.asarray(getattr(cm, f), jnp.float32) for cm in cameras])
+    return _Frames(st("K"), st("dist"), st("R"), st("t"), jnp.asarray(np.stack(dts)),
+                   jnp.asarray(np.stack(cts)), jnp.asarray(np.stack(nts)), jnp.asarray(mmpp, jnp.float32))
+
+
+def _bilinear(img, uv):
+    """Sample ``img`` (H, W) at ``uv`` (P, 2) px (x, y), clamped to the image."""
+    H, W = img.shape
+    x = jnp.clip(uv[:, 0], 0.0, W - 1.0)
+    y = jnp.clip(uv[:, 1], 0.0, H - 1.0)
+    x0 = jnp.clip(jnp.floor(x), 0, W - 2).astype(jnp.int32)
+    y0 = jnp.clip(jnp.floor(y), 0, H - 2).astype(jnp.int32)
+    fx, fy = x - x0, y - y0
+    a = img[y0, x0]
+    b = img[y0, x0 + 1]
+    c = img[y0 + 1, x0]
+    d = img[y0 + 1, x0 + 1]
+    return (a * (1 - fx) + b * fx) * (1 - fy) + (c * (1 - fx) + d * fx) * fy
+
+
+# --------------------------------------------------------------------------- residuals
+
+
+class _Args(eqx.Module):
+    template: HandModel
+    data: _Frames
+    base: jnp.ndarray  # (F, 31) poses the free DOFs are written into
+    prior: jnp.ndarray  # (F, 31) start poses of the pose prior
+    G: jnp.ndarray  # (19, G) length groups
+    mask: jnp.ndarray  # (2 + G,) 1 for the shape parameters this stage solves for
+    w: jnp.ndarray  # (7,) sil, cover, limit, prior, couple, shape, cap
+
+
+def _params_of(theta, args: _Args) -> ShapeParams:
+    th = theta * args.mask
+    return ShapeParams(th[0], th[1], args.G @ th[2:])
+
+
+def _frame_residuals(model, pose, start, dt, contour, normal, args: _Args):
+    d = args.data
+    w = args.w
+    v = skin(model, pose)
+
+    def view(K, dist, R, t, img, pts, nrm, s):
+        uv, _ = project(Camera(K, dist, R, t), v)
+        r_sil = _bilinear(img, uv) * s
+        cand = jax.lax.stop_gradient(uv[::_STRIDE])
+        pq = pts @ cand.T
+        d2 = jnp.sum(cand * cand, -1)[None, :] - 2.0 * pq
+        j = jnp.argmin(d2, axis=-1) * _STRIDE
+        e = (uv[j] - pts) * s
+        across = jnp.sum(e * nrm, -1)
+        along = nrm[:, 0] * e[:, 1] - nrm[:, 1] * e[:, 0]
+        cap = w[6]
+        return r_sil, jnp.concatenate([cap * jnp.tanh(across / cap), _TANGENTIAL * cap * jnp.tanh(along / cap)])
+
+    r_sil, r_cov = jax.vmap(view)(d.K, d.dist, d.R, d.t, dt, contour, normal, d.mm_per_px)
+    lo, hi = model.lower[6:], model.upper[6:]
+    th = pose[6:]
+    rng_deg = _DEG * (hi - lo)
+    pip, dip = pose[jnp.asarray(_PIP)], pose[jnp.asarray(_DIP)]
+    return jnp.concatenate([
+        w[0] * r_sil.reshape(-1), w[1] * r_cov.reshape(-1),
+        w[2] * _DEG * (jax.nn.relu(th - hi) + jax.nn.relu(lo - th)),
+        w[3] * _DEG * (th - start[6:]) * (90.0 / rng_deg),
+        w[4] * _DEG * (dip - (2.0 / 3.0) * pip)])
+
+
+def _residuals(y, args: _Args, *, free):
+    X, theta = y
+    model = reshape(args.template, _params_of(theta, args))
+    poses = args.base.at[:, jnp.asarray(free)].set(X)
+    r = jax.vmap(lambda p, s, dt, c, n: _frame_residuals(model, p, s, dt, c, n, args))(
+        poses, args.prior, args.data.dt, args.data.contour, args.data.normal)
+    return jnp.concatenate([r.reshape(-1), args.w[5] * 100.0 * theta[2:]])
+
+
+@eqx.filter_jit
+def _joint_core(template, data, poses0, prior, theta0, G, mask, w, *, free, steps, rtol, atol):
+    args = _Args(template, data, poses0, prior, G, mask, w)
+    fn = functools.partial(_residuals, free=free)
+    y0 = (poses0[:, jnp.asarray(free)], theta0)
+    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol, linear_solver=lx.Normal(lx.Cholesky()))
+    sol = optx.least_squares(fn, solver, y0, args, max_steps=steps, throw=False)
+    X, theta = sol.value
+    c0 = 0.5 * jnp.sum(fn(y0, args) ** 2)
+    c1 = 0.5 * jnp.sum(fn(sol.value, args) ** 2)
+    poses = poses0.at[:, jnp.asarray(free)].set(X)
+    model = reshape(template, _params_of(theta, args))
+    inside = jax.vmap(lambda p, dt: _inside_all(model, p, dt, data))(poses, data.dt)
+    return poses, theta, c0, c1, sol.stats["num_steps"], inside
+
+
+def _inside_all(model, pose, dt, data: _Frames):
+    v = skin(model, pose)
+
+    def view(K, dist, R, t, img):
+        uv, _ = project(Camera(K, dist, R, t), v)
+        return _bilinear(img, uv) <= 0.5
+
+    return jnp.mean(jnp.all(jax.vmap(view)(data.K, data.dist, data.R, data.t, dt), axis=0).astype(jnp.float32))
+
+
+# --------------------------------------------------------------------------- the API
+
+
+def calibrate_shape(masks_list: Sequence, cameras: Sequence[Camera], init_poses, *,
+                    settings: ShapeSettings = ShapeSettings(), template: HandModel | None = None,
+                    fit_settings=None, center=(0.0, 0.0, 0.0), notes: dict | None = None) -> ShapeResult:
+    """Estimate the hand's shape and the poses of F frames.
+
+    ``masks_list``: F frames, each (N, H, W) masks of the N ``cameras``; ``init_poses``
+    (F, 31) or (31,) start poses (radians/mm; e.g. from :func:`~jaxhand.fit.init.init_from_voxels`
+    or a known base); ``template``: the hand the shape is relative to (default: the
+    default right hand; its side is the profile's); ``fit_settings``: the
+    :class:`~jaxhand.fit.api.FitSettings` of the pose fits between joint solves
+    (``rounds`` > 1); ``center``: the workspace centre (for mm per pixel); ``notes``: put
+    in the profile's ``calibration`` record. Frames of an open hand (fingers straight,
+    some spread) fix the scale, palm and digit lengths; bent fingers fix the phalanges.
+    """
+    from ..hand import default_hand
+
+    t_start = time.perf_counter()
+    template = template or default_hand()
+    if len(masks_list) < 1:
+        raise FitError("calibrate_shape: needs at least one frame")
+    P = np.asarray(init_poses, np.float64)
+    if P.ndim == 1:
+        P = np.repeat(P[None], len(masks_list), 0)
+    if P.shape != (len(masks_list), N_DOF):
+        raise FitError(f"calibrate_shape: init_poses must be (31,) or ({len(masks_list)}, 31), got {P.shape}")
+    P = np.stack([np.asarray(check_pose(p, f"init_poses[{i}]")) for i, p in enumerate(P)])
+    s = settings
+    data = _frames_data(masks_list, cameras, s.n_contour, center)
+    G = jnp.asarray(_group_matrix(s.segments))
+    w = jnp.asarray([s.w_sil, s.w_cover, s.w_limit, s.w_prior, s.w_couple, s.w_shape, s.cover_cap_mm], jnp.float32)
+    free = tuple(range(N_DOF)) if s.free_wrist else tuple(range(6, N_DOF))
+    theta = jnp.zeros(2 + G.shape[1], jnp.float32)
+    poses = jnp.asarray(P, jnp.float32)
+    costs, steps = [], []
+    k = 2 + G.shape[1]
+    width = 1.0 if s.fit_width else 0.0
+    # Stages, one compiled solve (the mask is traced): the poses alone on the template,
+    # then the scale and palm width with them, then every length group too; each later
+    # round first re-fits the poses (multi-start) on the current shape.
+    masks_ = [np.zeros(k), np.r_[1.0, width, np.zeros(k - 2)]] + [np.r_[1.0, width, np.ones(k - 2)]] * s.rounds
+    inside = None
+    for r, mk in enumerate(masks_):
+        if r > 2:
+            poses = _refit_poses(masks_list, cameras, poses, theta * jnp.asarray(mk, jnp.float32), G, template,
+                                 fit_settings)
+        poses, theta, c0, c1, n, inside = _joint_core(template, data, poses, poses, theta, G,
+                                                      jnp.asarray(mk, jnp.float32), w, free=free,
+                                                      steps=s.steps, rtol=s.rtol, atol=s.atol)
+        costs.append((float(c0), float(c1)))
+        steps.append(int(n))
+    theta = theta * jnp.asarray(masks_[-1], jnp.float32)
+    if not np.all(np.isfinite(np.asarray(theta))) or not np.all(np.isfinite(np.asarray(poses))):
+        raise FitError("calibrate_shape: the joint solve produced NaN (check the masks and the start poses)")
+    params = ShapeParams(theta[0], theta[1], G @ theta[2:])
+    rec = {"frames": len(masks_list), "views": len(cameras), "segments": s.segments,
+           "rounds": s.rounds, "cost": [list(c) for c in costs],
+           "inside_rate": [round(float(x), 5) for x in np.asarray(inside)]}
+    if notes:
+        rec.update(notes)
+    try:
+        profile = HandProfile.from_params(params, side=template.side, calibration=rec)
+    except Exception as e:  # an estimate outside the plausible range
+        raise FitError(f"calibrate_shape: the estimated shape is not plausible ({e}); "
+                       "check that the frames show an open hand and the start poses") from None
+    model = profile.model()
+    return ShapeResult(profile=profile, model=model, poses=np.asarray(poses), dims=hand_dims(model),
+                       cost=costs, steps=steps, inside=np.asarray(inside),
+                       time_s=time.perf_counter() - t_start)
+
+
+def _refit_poses(masks_list, cameras, poses, theta, G, template, fit_settings):
+    """Multi-start pose fits (``fit_frame``) of every frame on the shape ``theta``."""
+    from .api import FitSettings, fit_frame
+
+    fs = fit_settings or FitSettings()
+    model = reshape(template, ShapeParams(theta[0], theta[1], G @ theta[2:]))
+    out = []
+    for m, p in zip(masks_list, poses):
+        res, _ = fit_frame(m, cameras, p, fs, model=model)
+        out.append(res.pose if res.ok else p)
+    return jnp.stack(out)
