@@ -183,11 +183,13 @@ def _sq_edt(sites, W, pred):
     return g
 
 
-def _field_core(vm: VoxelModel, *, F, C, Wo, Wi, max_dist, max_inside):
+def _field_core(vm: VoxelModel, center=None, *, F, C, Wo, Wi, max_dist, max_inside):
     cell = vm.size / 2 ** F
     lists = _occupied_lists(vm)
     lo, hi, any_occ = _bbox(lists, F)
     centre = jnp.where(any_occ, (lo + hi + 1) // 2, 2 ** (F - 1))
+    if center is not None:  # the caller knows where the hand is (e.g. a forearm runs off)
+        centre = jnp.floor((center - vm.origin) / cell).astype(jnp.int32)
     o_F = (centre - C // 2).astype(jnp.int32)
     pred = vm.origin[0] == vm.origin[0]  # true at run time (finite origin), unknown to XLA
     occ = _crop_occupancy(lists, o_F, F, C, pred)
@@ -210,11 +212,13 @@ def _field_core(vm: VoxelModel, *, F, C, Wo, Wi, max_dist, max_inside):
                  cell=float(cell), max_dist=float(max_dist), max_inside=float(max_inside))
 
 
-def _field_any(vm, **kw):
+def _field_any(vm, center=None, **kw):
     core = functools.partial(_field_core, **kw)
     if vm.batch_shape:  # frames one after the other: keeps each frame's passes unfused
-        return jax.lax.map(core, vm)
-    return core(vm)
+        if center is None:
+            return jax.lax.map(core, vm)
+        return jax.lax.map(lambda a: core(*a), (vm, jnp.broadcast_to(center, vm.batch_shape + (3,))))
+    return core(vm, center)
 
 
 _field_jit = jax.jit(_field_any, static_argnames=("F", "C", "Wo", "Wi", "max_dist", "max_inside"))
@@ -225,7 +229,8 @@ def _is_traced(x) -> bool:
 
 
 def build_field(vm: VoxelModel, *, level: int | None = None, crop: int | None = None,
-                max_dist: float = 64.0, max_inside: float = 12.0, cell_mm: float | None = None) -> Field:
+                max_dist: float = 64.0, max_inside: float = 12.0, cell_mm: float | None = None,
+                center=None) -> Field:
     """The distance field of a voxel model (see the module docstring).
 
     ``level``: the field's resolution level (cell = ``vm.size / 2**level``; default
@@ -233,6 +238,10 @@ def build_field(vm: VoxelModel, *, level: int | None = None, crop: int | None = 
     to 4 mm cells, a cell being occupied when any of its voxels is); ``crop``: cells a side
     (default :func:`default_crop`, 96 at 4 mm = 384 mm); ``max_dist`` / ``max_inside``:
     clamps (mm) outside / inside. ``cell_mm`` is an alternative to ``level``.
+    ``center``: world point (mm) the crop is centred on (default: the centre of the
+    model's bounding box). Give the hand's expected centre when the model holds more than
+    the hand (a forearm entering from the border): the crop then stays on the hand, the
+    forearm runs off its border (``truncated`` is set, without a warning).
 
     Jittable: called inside ``jax.jit`` it traces inline (the model's level, capacities and
     workspace size are static fields, so the shapes are known); called eagerly it runs one
@@ -257,10 +266,14 @@ def build_field(vm: VoxelModel, *, level: int | None = None, crop: int | None = 
         raise CarveError(f"build_field: crop must be >= 8 cells, got {crop}")
     kw = dict(F=F, C=C, Wo=int(math.ceil(max_dist / cell + 0.5)), Wi=int(math.ceil(max_inside / cell + 0.5)),
               max_dist=float(max_dist), max_inside=float(max_inside))
+    if center is not None:
+        center = jnp.asarray(center, jnp.float32)
+        if center.shape != (3,) or not (_is_traced(center) or bool(jnp.all(jnp.isfinite(center)))):
+            raise CarveError(f"build_field: center must be a finite (3,) point in mm, got {center}")
     if _is_traced(vm.origin):
-        return _field_any(vm, **kw)
-    field = _field_jit(vm, **kw)
-    if np.any(np.asarray(field.truncated)):
+        return _field_any(vm, center, **kw)
+    field = _field_jit(vm, center, **kw)
+    if center is None and np.any(np.asarray(field.truncated)):
         warnings.warn(f"build_field: the voxel model with a {max_dist:g} mm margin does not fit the "
                       f"{C} x {cell:g} mm = {C * cell:g} mm crop; distances near the crop border are "
                       "over-estimated (pass a larger crop=)", RuntimeWarning, stacklevel=2)

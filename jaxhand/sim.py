@@ -26,7 +26,7 @@ from .hand.model import matrix_to_rotvec
 
 __all__ = ["render_silhouettes", "render_color", "project_mesh", "base_pose", "named_pose",
            "POSE_NAMES", "random_poses", "degrade", "Degradation", "simulate_capture",
-           "default_scene", "rasterize", "sequence_poses", "simulate_sequence"]
+           "default_scene", "rasterize", "sequence_poses", "simulate_sequence", "scene_mesh"]
 
 # ----------------------------------------------------------------------------------
 # poses
@@ -218,17 +218,36 @@ def _check_in_front(depth, cameras):
                                f"(min depth {depth[i].min():.1f} mm); move the hand or the camera")
 
 
-def render_silhouettes(model: HandModel, pose, cameras: Sequence[Camera]) -> np.ndarray:
+def scene_mesh(model: HandModel, pose, *, forearm: bool | float = False):
+    """``(verts (V', 3) world mm, faces)`` of what the cameras see: the posed hand and,
+    with ``forearm`` (True, or a length in mm; True = 260 mm), the forearm stub of
+    :mod:`jaxhand.hand.forearm` behind the wrist."""
+    from .hand.forearm import forearm_mesh, posed_forearm
+
+    verts = np.asarray(_skin_jit(model, jnp.asarray(pose, jnp.float32)), np.float64)
+    faces = np.asarray(model.faces)
+    if forearm:
+        length = 260.0 if forearm is True else float(forearm)
+        fv, ff = forearm_mesh(model.shape.scale, length)
+        fw = np.asarray(posed_forearm(model, jnp.asarray(pose, jnp.float32), fv), np.float64)
+        faces = np.concatenate([faces, ff + len(verts)])
+        verts = np.concatenate([verts, fw])
+    return verts, faces
+
+
+def render_silhouettes(model: HandModel, pose, cameras: Sequence[Camera], *,
+                       forearm: bool | float = False) -> np.ndarray:
     """One uint8 mask per camera, (N, H, W), 255 where the posed hand covers the pixel
-    centre, 0 elsewhere. All cameras must share one image size."""
+    centre, 0 elsewhere. All cameras must share one image size. ``forearm``: also render
+    the forearm stub (see :func:`scene_mesh`), as real silhouettes hold the forearm."""
     sizes = {(c.width, c.height) for c in cameras}
     if len(sizes) != 1:
         raise JaxhandError(f"render_silhouettes: cameras have different sizes {sorted(sizes)}")
     w, h = sizes.pop()
-    verts = _skin_jit(model, jnp.asarray(pose, jnp.float32))
+    verts, faces = scene_mesh(model, pose, forearm=forearm)
     uv, depth = project_mesh(verts, cameras)
     _check_in_front(depth, cameras)
-    return np.stack([rasterize(uv[i], model.faces, w, h) for i in range(len(cameras))])
+    return np.stack([rasterize(uv[i], faces, w, h) for i in range(len(cameras))])
 
 
 BLUE_RGB = (30, 90, 190)
@@ -237,7 +256,7 @@ SKIN_RGB = (215, 160, 120)
 
 def render_color(model: HandModel, pose, cameras: Sequence[Camera], *, background=BLUE_RGB,
                  skin_rgb=SKIN_RGB, light=(0.3, -0.5, 0.8), gradient=0.25, noise=3.0,
-                 seed=0) -> np.ndarray:
+                 seed=0, forearm: bool | float = False) -> np.ndarray:
     """Shaded colour frames (N, H, W, 3) uint8 RGB (jaxhand's in-memory colour order) of the hand in front of a blue board,
     with a lighting gradient over the board and Gaussian pixel noise (the paper's §7.1
     set-up). Triangles are painted back to front with Lambert shading; the hand's pixels
@@ -246,10 +265,9 @@ def render_color(model: HandModel, pose, cameras: Sequence[Camera], *, backgroun
 
     rng = np.random.default_rng(seed)
     w, h = cameras[0].width, cameras[0].height
-    verts = np.asarray(_skin_jit(model, jnp.asarray(pose, jnp.float32)), np.float64)
+    verts, f = scene_mesh(model, pose, forearm=forearm)
     uv, depth = project_mesh(verts, cameras)
     _check_in_front(depth, cameras)
-    f = model.faces
     tri = verts[f]
     n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
@@ -371,9 +389,10 @@ def default_scene(rig_name: str = "4view"):
 
 
 def simulate_capture(out_dir, *, pose="paper-mp10", rig_name="4view", color=False, model=None,
-                     cameras=None, frame="000000", seed=0):
+                     cameras=None, frame="000000", seed=0, forearm: bool | float = False):
     """Render one frame and write it as a capture folder (masks or colour images, plus
-    truth.json). Returns the path."""
+    truth.json). ``forearm``: include the forearm stub (see :func:`scene_mesh`). Returns
+    the path."""
     from . import io as jio
     from .camera import rig
     from .hand import fingertips
@@ -381,7 +400,8 @@ def simulate_capture(out_dir, *, pose="paper-mp10", rig_name="4view", color=Fals
     model = model or default_hand()
     cams = cameras if cameras is not None else rig(rig_name)
     p = named_pose(pose) if isinstance(pose, str) else np.asarray(pose, np.float32)
-    imgs = render_color(model, p, cams, seed=seed) if color else render_silhouettes(model, p, cams)
+    imgs = (render_color(model, p, cams, seed=seed, forearm=forearm) if color
+            else render_silhouettes(model, p, cams, forearm=forearm))
     truth = make_truth(model, p)
     jio.write_capture(out_dir, cams, {frame: imgs}, truth=truth)
     return out_dir
@@ -419,7 +439,8 @@ def sequence_poses(n_frames: int, *, seed: int = 0, keys=("flat", "fist", "flat"
     return P.astype(np.float32)
 
 
-def simulate_sequence(out_dir, n_frames: int = 100, *, rig_name="4view", seed=0, model=None, color=False):
+def simulate_sequence(out_dir, n_frames: int = 100, *, rig_name="4view", seed=0, model=None, color=False,
+                      forearm: bool | float = False):
     """Write a simulated sequence capture (frames ``000000``.., per-frame truth)."""
     from . import io as jio
     from .camera import rig
@@ -430,12 +451,27 @@ def simulate_sequence(out_dir, n_frames: int = 100, *, rig_name="4view", seed=0,
     frames, truth = {}, {}
     for k, p in enumerate(P):
         name = f"{k:06d}"
-        frames[name] = render_color(model, p, cams, seed=seed + k) if color else render_silhouettes(model, p, cams)
+        frames[name] = (render_color(model, p, cams, seed=seed + k, forearm=forearm) if color
+                        else render_silhouettes(model, p, cams, forearm=forearm))
         t = make_truth(model, p)
         truth[name] = {"pose": t["pose"], "fingertips_mm": t["fingertips_mm"]}
     jio.write_capture(out_dir, cams, frames, truth={"pose_units": {"angles": "deg", "lengths": "mm"},
                                                     "frames": truth})
     return out_dir
+
+
+def _sim_hand(scale, profile):
+    """The simulated hand of the CLI: the default, scaled, or a profile's."""
+    if scale is not None and profile is not None:
+        raise JaxhandError("--scale and --hand: give one (a profile holds its own scale)")
+    if profile is not None:
+        from .hand.profile import load_profile
+        return load_profile(profile).model()
+    if scale is not None:
+        if not (0.5 <= scale <= 2.0):
+            raise JaxhandError(f"--scale must be in [0.5, 2], got {scale}")
+        return default_hand(scale=scale)
+    return None
 
 
 def main(argv=None):
@@ -450,10 +486,22 @@ def main(argv=None):
     ap.add_argument("--out", default="out/sim", help="capture folder to write")
     ap.add_argument("--sequence", type=int, default=0, metavar="N",
                     help="write a smooth N-frame motion (open -> fist -> pinch -> ...) instead of one pose")
+    ap.add_argument("--forearm", action="store_true",
+                    help="render a forearm behind the wrist too, as real silhouettes show it")
+    ap.add_argument("--scale", type=float, default=None,
+                    help="simulate a hand this many times the default hand's size (e.g. 0.85, 1.15)")
+    ap.add_argument("--hand", default=None, metavar="PROFILE",
+                    help="simulate the hand of a profile JSON (other proportions; docs/hand_shape.md)")
     args = ap.parse_args(argv)
+    try:
+        model = _sim_hand(args.scale, args.hand)
+    except JaxhandError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     if args.sequence:
         try:
-            path = simulate_sequence(args.out, args.sequence, rig_name=args.rig, seed=args.seed, color=args.color)
+            path = simulate_sequence(args.out, args.sequence, rig_name=args.rig, seed=args.seed, color=args.color,
+                                     forearm=args.forearm, model=model)
         except JaxhandError as e:
             print(f"error: {e}", file=sys.stderr)
             return 2
@@ -461,7 +509,8 @@ def main(argv=None):
         return 0
     try:
         pose = random_poses(1, seed=args.seed, spread=args.spread)[0] if args.pose == "random" else args.pose
-        path = simulate_capture(args.out, pose=pose, rig_name=args.rig, color=args.color, seed=args.seed)
+        path = simulate_capture(args.out, pose=pose, rig_name=args.rig, color=args.color, seed=args.seed,
+                                forearm=args.forearm, model=model)
     except JaxhandError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

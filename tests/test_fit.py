@@ -203,3 +203,61 @@ def test_cli_capture_and_errors(tmp_path, capsys):
     assert (out / "000000.json").exists() and (out / "000000.ply").exists()
     assert main(["--capture", str(tmp_path / "nope"), "--out", str(out)]) == 2
     assert "error" in capsys.readouterr().err
+
+
+def test_explicit_jacobian_equals_autodiff(hand, field7, scene, cams4):
+    """The LM's explicit Jacobian (one kinematics pass, analytic skinning Jacobian, the
+    forearm stub rigid with the wrist) equals forward-mode autodiff of the residuals."""
+    from jaxhand.fit.common import free_dofs
+    from jaxhand.fit.lm import _Args, residuals, residuals_and_jacobian
+    _, F = field7
+    cov = make_coverage(scene[1], cams4)
+    rng = np.random.default_rng(3)
+    p = jnp.asarray(base_pose()).at[6:].add(jnp.asarray(rng.normal(0, 0.3, 25), jnp.float32))
+    p = p.at[0:3].add(jnp.array([4.0, -3.0, 2.0])).at[3:6].add(jnp.array([0.05, -0.1, 0.08]))
+    w = jnp.array([1.0, 3.0, 0.3, 0.05, 0.3], jnp.float32)
+    args = _Args(hand, F, p, jnp.asarray(base_pose()), cov, jnp.zeros((4, 96), jnp.int32), w, jnp.float32(12.0))
+    for free in (free_dofs(True), free_dofs(False)):
+        x = p[jnp.asarray(free)]
+        for forearm in (False, True):
+            kw = dict(free=free, objective="full", forearm=forearm)
+            J_ad = np.asarray(jax.jacfwd(lambda y: residuals(y, args, **kw))(x))
+            r, J = residuals_and_jacobian(x, args, **kw)
+            np.testing.assert_allclose(np.asarray(r), np.asarray(residuals(x, args, **kw)), atol=1e-3)
+            assert np.abs(J_ad).max() > 10.0 and np.count_nonzero(J_ad) > 1000
+            np.testing.assert_allclose(np.asarray(J), J_ad, atol=2e-3 * np.abs(J_ad).max())
+
+
+def test_forearm_in_the_silhouettes(hand, cams4, scene):
+    """A capture whose silhouettes hold a forearm entering from the image border: the
+    masks grow (and reach the border), the crop stays on the hand, and the fit with the
+    known base is as good as without the forearm."""
+    from jaxhand.sim import render_silhouettes
+    truth, masks = scene
+    fm = render_silhouettes(hand, truth, cams4, forearm=True)
+    assert np.all((fm > 0) >= (masks > 0)) and (fm > 0).sum() > 1.2 * (masks > 0).sum()
+    assert fm[0][-1].any()  # the front view: the forearm leaves through the bottom border
+    fs = FitSettings(method="lm", level=LEVEL)
+    res_f, _ = fit_frame(fm, cams4, base_pose(), fs, model=hand)
+    res, _ = fit_frame(masks, cams4, base_pose(), fs, model=hand)
+    e_f = pose_errors(np.asarray(res_f.pose), truth, hand)
+    e = pose_errors(np.asarray(res.pose), truth, hand)
+    assert res_f.ok
+    assert float(e_f["mean_deg"]) <= float(e["mean_deg"]) + 1.0, (e_f["mean_deg"], e["mean_deg"])
+    i = DOF_INDEX["index_mp_flex"]
+    assert abs(np.degrees(float(res_f.pose[i] - truth[i]))) < 3.0
+
+
+def test_field_crop_centre(cams4, scene):
+    """A crop centred on a given point holds the same distances as the bounding-box crop
+    wherever both hold the model (the crop is a window on one grid)."""
+    from jaxhand.field import field_distance
+    vm = carve(scene[1], cams4, level=7)
+    a = build_field(vm)
+    b = build_field(vm, center=np.asarray(a.centroid) + np.array([12.0, -8.0, 20.0]))
+    assert not np.allclose(np.asarray(a.origin), np.asarray(b.origin))
+    pts = np.asarray(vm.centers())[::7] + np.array([1.0, -2.0, 1.5])
+    np.testing.assert_allclose(np.asarray(field_distance(a, pts, signed=True)),
+                               np.asarray(field_distance(b, pts, signed=True)), atol=1e-4)
+    with pytest.raises(JaxhandError, match="center"):
+        build_field(vm, center=[0.0, np.nan, 0.0])

@@ -11,6 +11,7 @@ import time
 from typing import Sequence
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from ..camera import Camera
@@ -47,6 +48,12 @@ class FitSettings:
             raise FitError(f"level must be in 1..9, got {self.level}")
 
 
+@jax.jit
+def _hand_centre(model, pose):
+    from ..hand import skin
+    return jnp.mean(skin(model, pose), axis=0)
+
+
 def _ms(t0):
     return (time.perf_counter() - t0) * 1000.0
 
@@ -69,7 +76,9 @@ def fit_frame(masks, cameras: Sequence[Camera], init_pose, settings: FitSettings
     jax.block_until_ready(vm)
     t_carve = _ms(t0)
     t0 = time.perf_counter()
-    field = build_field(vm)
+    # The crop is centred on the start pose's hand, so a forearm in the silhouettes runs
+    # off the crop's border instead of pulling the crop off the fingers.
+    field = build_field(vm, center=_hand_centre(model, p0))
     jax.block_until_ready(field)
     t_field = _ms(t0)
     t0 = time.perf_counter()

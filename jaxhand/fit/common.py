@@ -78,6 +78,9 @@ class LMSettings:
     flexion DOFs moved that fraction toward their upper limit; all are solved in one batch
     for ``start_steps`` steps, each digit keeps the hypothesis that explains its own data
     best, and the combination is polished for ``max_steps``. One entry = a single start.
+    ``forearm``: the coverage term may explain contour samples by a forearm stub rigid
+    with the wrist (:mod:`jaxhand.hand.forearm`), so a forearm in the silhouettes does not
+    pull the palm or the thumb (harmless without one: no samples lie there).
     """
 
     objective: str = "full"
@@ -93,6 +96,7 @@ class LMSettings:
     rtol: float = 1e-4
     atol: float = 1e-4
     freeze_wrist: bool = True
+    forearm: bool = True
 
     def __post_init__(self):
         if self.objective not in ("paper", "full"):

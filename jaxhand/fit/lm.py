@@ -98,25 +98,48 @@ def _project_views(cov: Coverage, v):
 _ASSIGN_STRIDE = 2
 
 
-def assign_contours(cov: Coverage, v):
-    """Nearest projected vertex (N, N_CONTOUR) int32 of every contour sample, among every
-    ``_ASSIGN_STRIDE``-th vertex."""
-    uv = _project_views(cov, v[::_ASSIGN_STRIDE])  # (N, V', 2)
-    # |p - q|^2 = |p|^2 - 2 p.q + |q|^2 : a matrix product instead of a (K, V, 2) tensor.
-    pq = jnp.einsum("nkc,nvc->nkv", cov.points, uv)
-    d2 = jnp.sum(uv * uv, -1)[:, None, :] - 2.0 * pq
-    return (jnp.argmin(d2, axis=-1) * _ASSIGN_STRIDE).astype(jnp.int32)
+def coverage_candidates(model: HandModel, pose, v, forearm: bool):
+    """The points a contour sample may be explained by (C, 3): every ``_ASSIGN_STRIDE``-th
+    surface vertex and, with ``forearm``, the forearm stub's points
+    (:mod:`jaxhand.hand.forearm`; rigid with the wrist)."""
+    cand = v[::_ASSIGN_STRIDE]
+    if forearm:
+        from ..hand.forearm import forearm_points, posed_forearm
+
+        cand = jnp.concatenate([cand, posed_forearm(model, pose, forearm_points(model.shape.scale))])
+    return cand
 
 
-def _coverage_residuals(cov: Coverage, v, assign, cap):
-    """Per contour sample: distance (mm at the workspace) to its assigned projected vertex,
-    robustly capped (``cap * tanh(r / cap)``). The assignment (nearest vertex) is made
-    without gradient at every evaluation (so the cost is exact), and the Jacobian flows
-    only through the assigned vertices."""
+def candidate_parts(model: HandModel, forearm: bool) -> np.ndarray:
+    """Part of every candidate (0 palm, 1 thumb, 2-5 fingers, 6 forearm stub)."""
+    part = np.asarray(model.part)[::_ASSIGN_STRIDE]
+    if forearm:
+        from ..hand.forearm import forearm_points
+
+        part = np.concatenate([part, np.full(len(forearm_points(model.shape.scale)), 6)])
+    return part.astype(np.int32)
+
+
+def assign_contours(cov: Coverage, cand):
+    """Nearest projected candidate (N, N_CONTOUR) int32 of every contour sample."""
+    uv = _project_views(cov, cand)  # (N, C, 2)
+    p = cov.points
+    d2 = (p[:, :, None, 0] - uv[:, None, :, 0]) ** 2 + (p[:, :, None, 1] - uv[:, None, :, 1]) ** 2
+    # The first index of the minimum, as a min over a masked index range: XLA's CPU
+    # argmin (a variadic reduction) is 2-3x slower than two plain reductions.
+    n = d2.shape[-1]
+    return jnp.min(jnp.where(d2 <= jnp.min(d2, -1, keepdims=True), jnp.arange(n, dtype=jnp.int32), n), -1)
+
+
+def _coverage_residuals(cov: Coverage, cand, assign, cap):
+    """Per contour sample: distance (mm at the workspace) to its assigned projected
+    candidate, robustly capped (``cap * tanh(r / cap)``). The assignment (nearest
+    candidate) is made without gradient at every evaluation (so the cost is exact), and
+    the Jacobian flows only through the assigned points."""
     from ..camera import Camera, project
 
     def one(K, d, R, t, pts, s, j):
-        uv, _ = project(Camera(K, d, R, t), v[j])
+        uv, _ = project(Camera(K, d, R, t), cand[j])
         e = uv - pts
         r = jnp.sqrt(jnp.sum(e * e, -1) + 1e-6) * s
         return cap * jnp.tanh(r / cap)
@@ -139,7 +162,7 @@ def _pose_of(x, args: _Args, free):
     return args.base.at[jnp.asarray(free)].set(x)
 
 
-def residuals(x, args: _Args, *, free, objective):
+def residuals(x, args: _Args, *, free, objective, forearm=False):
     """The residual vector for the free DOFs ``x``; concatenated groups (see module)."""
     pose = _pose_of(x, args, free)
     v = skin(args.model, pose)
@@ -148,8 +171,9 @@ def residuals(x, args: _Args, *, free, objective):
         lo, hi = args.model.lower[6:], args.model.upper[6:]
         th = pose[6:]
         r.append(args.w[1] * _DEG * (jax.nn.relu(th - hi) + jax.nn.relu(lo - th)))
-        assign = assign_contours(args.cover, jax.lax.stop_gradient(v))
-        r.append(args.w[2] * _coverage_residuals(args.cover, v, assign, args.cap))
+        cand = coverage_candidates(args.model, pose, v, forearm)
+        assign = assign_contours(args.cover, jax.lax.stop_gradient(cand))
+        r.append(args.w[2] * _coverage_residuals(args.cover, cand, assign, args.cap))
         # Scaled by 90 deg / range: small-range DOFs (the index/middle CM flexion) stay
         # near the start unless the data insist; they would otherwise trade with the MP.
         rng_deg = _DEG * (args.model.upper[6:] - args.model.lower[6:])
@@ -159,6 +183,98 @@ def residuals(x, args: _Args, *, free, objective):
         dip = pose[jnp.asarray(_DIP)]
         r.append(args.w[4] * _DEG * (dip - (2.0 / 3.0) * pip))
     return jnp.concatenate(r)
+
+
+def _project_jac(cov: Coverage, pts):
+    """Pixels (N, K, 2) of world points ``pts`` (N, K, 3) (one set per view) and their
+    Jacobians d uv / d p (N, K, 2, 3)."""
+    from ..camera import Camera, project
+
+    def one(K, d, R, t, P):
+        cam = Camera(K, d, R, t)
+        f = lambda q: project(cam, q)[0]
+        return f(P), jax.vmap(jax.jacfwd(f))(P)
+
+    return jax.vmap(one)(cov.K, cov.dist, cov.R, cov.t, pts)
+
+
+def residuals_and_jacobian(x, args: _Args, *, free, objective, forearm=False):
+    """:func:`residuals` and its Jacobian (R, len(free)), built explicitly from one forward
+    kinematics pass and the analytic skinning Jacobian (``skin_pose_jacobian``): the
+    linear part optimistix materialises is then one small matrix product instead of a
+    forward-mode pass through the skinning, the field and the projection per DOF. Equal
+    to ``jax.jacfwd(residuals)`` (tested)."""
+    from ..field import _trilinear
+    from ..hand.model import _blend, forward_kinematics, skin_pose_jacobian
+
+    model = args.model
+    fr = jnp.asarray(free)
+    pose = _pose_of(x, args, free)
+    kin = forward_kinematics(model, pose)
+    v = _blend(model, kin)
+    Js = skin_pose_jacobian(model, pose, kin, v)[fr]  # (F, V, 3)
+    val, g = _trilinear(args.field, v)
+    out = val > 0.0
+    r = [args.w[0] * jnp.maximum(val, 0.0)]
+    J = [args.w[0] * jnp.where(out[:, None], jnp.einsum("vc,fvc->vf", g, Js), 0.0)]
+    if objective == "full":
+        E = jnp.eye(31, dtype=x.dtype)[6:][:, fr]  # d pose[6:] / d x
+        lo, hi = model.lower[6:], model.upper[6:]
+        th = pose[6:]
+        r.append(args.w[1] * _DEG * (jax.nn.relu(th - hi) + jax.nn.relu(lo - th)))
+        slope = (th > hi).astype(x.dtype) - (th < lo).astype(x.dtype)
+        J.append(args.w[1] * _DEG * slope[:, None] * E)
+        cand = coverage_candidates(model, pose, v, forearm)
+        Jcand = Js[:, ::_ASSIGN_STRIDE]
+        if forearm:  # the stub moves with the wrist only
+            stub = cand[Jcand.shape[1]:]
+            Jst = jnp.zeros((len(free), stub.shape[0], 3), x.dtype)
+            if free[0] == 0:
+                from ..hand.model import _left_jacobian
+
+                w = _left_jacobian(pose[3:6]).T
+                Jst = Jst.at[0:3].set(jnp.broadcast_to(jnp.eye(3, dtype=x.dtype)[:, None, :], (3,) + stub.shape))
+                Jst = Jst.at[3:6].set(jnp.cross(w[:, None, :], (stub - pose[0:3])[None]))
+            Jcand = jnp.concatenate([Jcand, Jst], 1)
+        assign = assign_contours(args.cover, jax.lax.stop_gradient(cand))  # (N, K)
+        uv, Juv = _project_jac(args.cover, cand[assign])
+        e = uv - args.cover.points
+        nrm = jnp.sqrt(jnp.sum(e * e, -1) + 1e-6)
+        sc = args.cover.mm_per_px[:, None]
+        rc = args.cap * jnp.tanh(nrm * sc / args.cap)
+        drc = (1.0 - jnp.tanh(nrm * sc / args.cap) ** 2) * sc / nrm  # d rc / d e = drc * e
+        dv = jnp.einsum("nk,nkc,nkcd->nkd", drc, e, Juv)  # (N, K, 3)
+        Jc = jnp.einsum("nkd,fnkd->nkf", dv, Jcand[:, assign])
+        r.append(args.w[2] * rc.reshape(-1))
+        J.append(args.w[2] * Jc.reshape(-1, Jc.shape[-1]))
+        rng_deg = _DEG * (model.upper[6:] - model.lower[6:])
+        sp = args.w[3] * _DEG * (90.0 / rng_deg)
+        r.append(sp * (th - args.prior[6:]))
+        J.append(sp[:, None] * E)
+        pip = jnp.asarray(_PIP)
+        dip = jnp.asarray(_DIP)
+        r.append(args.w[4] * _DEG * (pose[dip] - (2.0 / 3.0) * pose[pip]))
+        Ef = jnp.eye(31, dtype=x.dtype)[:, fr]
+        J.append(args.w[4] * _DEG * (Ef[dip] - (2.0 / 3.0) * Ef[pip]))
+    return jnp.concatenate(r), jnp.concatenate(J, 0)
+
+
+def _explicit_fn(free, objective, forearm):
+    """``residuals`` as a ``custom_jvp`` whose tangent is the explicit Jacobian times the
+    tangent (what LM's linearisation then stores)."""
+
+    @jax.custom_jvp
+    def f(x, args):
+        return residuals_and_jacobian(x, args, free=free, objective=objective, forearm=forearm)[0]
+
+    @f.defjvp
+    def f_jvp(primals, tangents):
+        x, args = primals
+        dx, _ = tangents
+        r, J = residuals_and_jacobian(x, args, free=free, objective=objective, forearm=forearm)
+        return r, J @ dx
+
+    return f
 
 
 def _solve(model, field, pose0, prior, cover, settings: LMSettings, max_steps: int):
@@ -171,8 +287,10 @@ def _solve(model, field, pose0, prior, cover, settings: LMSettings, max_steps: i
     n_views, n_pts = cover.points.shape[:2]
     no_assign = jnp.zeros((n_views, n_pts), jnp.int32)
 
+    res = _explicit_fn(free, settings.objective, settings.forearm)
+
     def fn(x, a):
-        return residuals(x, a, free=free, objective=settings.objective), None
+        return res(x, a), None
 
     def make_args(x):
         return _Args(model, field, pose0, prior, cover, no_assign, w, cap)
@@ -188,40 +306,48 @@ def _solve(model, field, pose0, prior, cover, settings: LMSettings, max_steps: i
     # through the scan and close over the rest, which no step changes.
     dyn0, static = eqx.partition(state0, eqx.is_array)
 
-    def body(carry, _):
-        x, dyn, done, it = carry
+    def advance(x, dyn, cost):
         state = eqx.combine(dyn, static)
-        args = make_args(x)
-        pose = _pose_of(x, args, free)
-        rate = jnp.mean(field_inside(field, skin(model, pose)).astype(jnp.float32))
-        cost = 0.5 * jnp.sum(fn(x, args)[0] ** 2)
-        x2, state2, _ = solver.step(fn, x, args, {}, state, tags)
-        term, _ = solver.terminate(fn, x2, args, {}, state2, tags)
-        bad = ~jnp.all(jnp.isfinite(x2))
+        x2, state2, _ = solver.step(fn, x, make_args(x), {}, state, tags)
+        term, _ = solver.terminate(fn, x2, make_args(x2), {}, state2, tags)
+        # ``state2.f_info`` holds the residuals at ``x2`` (the last accepted point).
+        cost2 = 0.5 * jnp.sum(state2.f_info.residual ** 2)
+        bad = ~(jnp.all(jnp.isfinite(x2)) & jnp.isfinite(cost2))
         dyn2, _ = eqx.partition(state2, eqx.is_array)
-        x_next = jnp.where(done, x, x2)
-        dyn_next = jax.tree_util.tree_map(lambda a, b: jnp.where(done, a, b), dyn, dyn2)
-        it_next = it + jnp.where(done, 0, 1)
-        return (x_next, dyn_next, done | term | bad, it_next), (pose, cost, rate)
+        return x2, dyn2, cost2, term | bad
 
-    (x, _, done, it), (tp, tc, tr) = jax.lax.scan(
-        body, (x0, dyn0, jnp.array(False), jnp.array(0)), None, length=max_steps + 1)
-    return tp[-1], tp, tc, tr, jnp.minimum(it, max_steps), done
+    def body(carry, _):
+        x, dyn, cost, done, it = carry
+        # Once done, the step is skipped (a real branch for one frame; under ``vmap`` both
+        # sides run and the select keeps the finished lane's state).
+        x2, dyn2, cost2, stop = jax.lax.cond(done, lambda: (x, dyn, cost, jnp.array(True)),
+                                             lambda: advance(x, dyn, cost))
+        it_next = it + jnp.where(done, 0, 1)
+        return (x2, dyn2, cost2, done | stop, it_next), (x2, cost2)
+
+    # Step 1 evaluates the start (optimistix accepts its first step at ``y0``), so row k of
+    # the trace is the state after k updates (accepted or rejected), row 0 the start.
+    carry0 = (x0, dyn0, jnp.array(jnp.inf, jnp.float32), jnp.array(False), jnp.array(-1))
+    (x, _, _, done, it), (tx, tc) = jax.lax.scan(body, carry0, None, length=max_steps + 1)
+    tp = jax.vmap(lambda xi: _pose_of(xi, args0, free))(tx)
+    tr = jax.vmap(lambda p: jnp.mean(field_inside(field, skin(model, p)).astype(jnp.float32)))(tp)
+    return tp[-1], tp, tc, tr, jnp.clip(it, 0, max_steps), done
 
 
 def _digit_costs(model, field, pose, cover, settings):
     """Per digit (thumb, index, middle, ring, little) data cost of ``pose``: squared
     outside distances of the digit's vertices plus squared coverage residuals of the
-    contour samples whose nearest vertex is on that digit."""
+    contour samples whose nearest candidate is on that digit."""
     v = skin(model, pose)
     part = jnp.asarray(model.part)
     d = settings.w_out * outside_distance(field, v)
-    c_out = jax.ops.segment_sum(d * d, part, num_segments=6)
-    assign = assign_contours(cover, v)
-    rc = (settings.w_cover * _coverage_residuals(cover, v, assign, settings.cover_cap_mm)) ** 2
-    pc = part[assign]
-    c_cov = jax.ops.segment_sum(rc.reshape(-1), pc.reshape(-1), num_segments=6)
-    return (c_out + c_cov)[1:]
+    c_out = jax.ops.segment_sum(d * d, part, num_segments=7)
+    cand = coverage_candidates(model, pose, v, settings.forearm)
+    assign = assign_contours(cover, cand)
+    rc = (settings.w_cover * _coverage_residuals(cover, cand, assign, settings.cover_cap_mm)) ** 2
+    pc = jnp.asarray(candidate_parts(model, settings.forearm))[assign]
+    c_cov = jax.ops.segment_sum(rc.reshape(-1), pc.reshape(-1), num_segments=7)
+    return (c_out + c_cov)[1:6]
 
 
 _DIGIT_DOFS = (tuple(range(6, 11)),) + tuple(tuple(range(11 + 5 * k, 16 + 5 * k)) for k in range(4))
