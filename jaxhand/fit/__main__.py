@@ -42,6 +42,13 @@ def _parse(argv):
     ap.add_argument("--track", action="store_true", help="fit the frames in order, each warm-started "
                     "from the previous one (see jaxhand.fit.track)")
     ap.add_argument("--smooth", type=float, default=0.1, help="--track: temporal smoothness weight (per deg)")
+    ap.add_argument("--hand", default=None, metavar="PROFILE",
+                    help="fit with the hand of a profile JSON (written by --calibrate-shape; docs/hand_shape.md)")
+    ap.add_argument("--calibrate-shape", action="store_true",
+                    help="estimate the hand's dimensions from the frames (an open hand) jointly with their poses "
+                    "and write <out>/hand_profile.json (see jaxhand.fit.shape)")
+    ap.add_argument("--segments", choices=("digit", "phalanx"), default="digit",
+                    help="--calibrate-shape: one length per digit (open hands) or per bone (bent fingers too)")
     ap.add_argument("--quiet", action="store_true")
     return ap.parse_args(argv)
 
@@ -87,6 +94,9 @@ def _run(args) -> int:
         fs = dataclasses.replace(fs, paper=dataclasses.replace(fs.paper, max_iter=args.iterations),
                                  lm=dataclasses.replace(fs.lm, max_steps=args.iterations))
     model = default_hand()
+    if args.hand:
+        from ..hand.profile import load_profile
+        model = load_profile(args.hand).model()
     out = Path(args.out)
 
     # ---- the data: a capture, or the built-in scene rendered in memory
@@ -138,6 +148,8 @@ def _run(args) -> int:
               f"{' (' + fs.lm.objective + ' objective)' if fs.method == 'lm' else ''}, level {fs.level} "
               f"({fs.size / 2 ** fs.level:g} mm voxels), {len(cams)} views, {len(frames)} frame(s)")
 
+    if args.calibrate_shape:
+        return _run_calibrate(args, model, cams, frames, load, init, fs, out, known_base)
     if args.track:
         return _run_track(args, model, cams, frames, load, init, fs, out, known_base)
 
@@ -242,6 +254,38 @@ def _run_track(args, model, cams, frames, load, init, fs, out, known_base) -> in
               + (f", mean joint error {np.mean(errs):.2f} deg" if errs else ""))
         print(f"wrote {len(results)} result file(s) to {out}/")
     return 0 if all(f.result.ok for f in results) else 1
+
+
+def _run_calibrate(args, model, cams, frames, load, init, fs, out, known_base) -> int:
+    from ..hand.profile import save_profile
+    from .common import pose_errors
+    from .shape import ShapeSettings, calibrate_shape, describe
+
+    masks, truths, starts = [], [], []
+    for fr in frames:
+        m, t, _ = load(fr)
+        masks.append(m)
+        truths.append(t)
+        if init is not None:
+            starts.append(init)
+        elif not args.capture:
+            from ..sim import base_pose
+            starts.append(base_pose())
+        else:
+            starts.append(_init_capture(model, m, cams, fs))
+    res = calibrate_shape(masks, cams, np.stack(starts), side=model.side, fit_settings=fs, center=fs.center,
+                          settings=ShapeSettings(segments=args.segments, free_wrist=not known_base),
+                          notes={"capture": str(args.capture or "built-in scene"), "frame_names": list(frames)})
+    path = save_profile(out / "hand_profile.json", res.profile)
+    if not args.quiet:
+        for line in describe(res):
+            print("  " + line)
+        for fr, t, p in zip(frames, truths, res.poses):
+            if t is not None:
+                e = pose_errors(p, t)
+                print(f"  {fr}: pose error mean {float(e['mean_deg']):.2f} deg, max {float(e['max_deg']):.2f} deg")
+        print(f"wrote {path} (fit with it: --hand {path})")
+    return 0
 
 
 def _init_capture(model, masks, cams, fs):

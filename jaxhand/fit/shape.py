@@ -51,7 +51,7 @@ from ..hand import DOF_INDEX, FINGERS, N_DOF, HandModel, skin
 from ..hand.profile import LENGTH_BONES, N_LENGTH, HandProfile, ShapeParams, hand_dims, reshape
 from .common import check_pose
 
-__all__ = ["ShapeSettings", "ShapeResult", "calibrate_shape", "shape_groups", "SEGMENT_MODES"]
+__all__ = ["ShapeSettings", "ShapeResult", "calibrate_shape", "shape_groups", "describe", "SEGMENT_MODES"]
 
 SEGMENT_MODES = ("digit", "phalanx")
 _DEG = 180.0 / math.pi
@@ -317,14 +317,14 @@ def _inside_all(model, pose, dt, data: _Frames):
 
 
 def calibrate_shape(masks_list: Sequence, cameras: Sequence[Camera], init_poses, *,
-                    settings: ShapeSettings = ShapeSettings(), template: HandModel | None = None,
+                    settings: ShapeSettings = ShapeSettings(), side: str = "right",
                     fit_settings=None, center=(0.0, 0.0, 0.0), notes: dict | None = None) -> ShapeResult:
     """Estimate the hand's shape and the poses of F frames.
 
     ``masks_list``: F frames, each (N, H, W) masks of the N ``cameras``; ``init_poses``
     (F, 31) or (31,) start poses (radians/mm; e.g. from :func:`~jaxhand.fit.init.init_from_voxels`
-    or a known base); ``template``: the hand the shape is relative to (default: the
-    default right hand; its side is the profile's); ``fit_settings``: the
+    or a known base); ``side``: the hand's side (the shape is relative to that side's
+    default hand, the template); ``fit_settings``: the
     :class:`~jaxhand.fit.api.FitSettings` of the pose fits between joint solves
     (``rounds`` > 1); ``center``: the workspace centre (for mm per pixel); ``notes``: put
     in the profile's ``calibration`` record. Frames of an open hand (fingers straight,
@@ -333,7 +333,9 @@ def calibrate_shape(masks_list: Sequence, cameras: Sequence[Camera], init_poses,
     from ..hand import default_hand
 
     t_start = time.perf_counter()
-    template = template or default_hand()
+    if side not in ("right", "left"):
+        raise FitError(f"calibrate_shape: side must be 'right' or 'left', got {side!r}")
+    template = default_hand(side)
     if len(masks_list) < 1:
         raise FitError("calibrate_shape: needs at least one frame")
     P = np.asarray(init_poses, np.float64)
@@ -397,3 +399,18 @@ def _refit_poses(masks_list, cameras, poses, theta, G, template, fit_settings):
         res, _ = fit_frame(m, cameras, p, fs, model=model)
         out.append(res.pose if res.ok else p)
     return jnp.stack(out)
+
+
+def describe(result: ShapeResult) -> list[str]:
+    """Lines that print a calibration's outcome: the factors and the dimensions (mm)."""
+    p, d = result.profile, result.dims
+    out = [f"scale {p.scale:.4f} (widths, thicknesses), palm width x{p.palm_width:.4f}",
+           f"hand length {d['hand_length']:.1f} mm (wrist crease to middle fingertip), palm length "
+           f"{d['palm_length']:.1f} mm, knuckle span {d['knuckle_span']:.1f} mm",
+           "digits (thumb CM to tip, fingers MP to tip): "
+           + ", ".join(f"{k} {v:.1f}" for k, v in d["digit"].items()) + " mm"]
+    L = d["lengths"]
+    out.append("bones (mm): " + ", ".join(f"{n} {L[n]:.1f}" for n in LENGTH_BONES))
+    out.append(f"{len(result.poses)} frame(s), inside rate " + ", ".join(f"{x:.3f}" for x in result.inside)
+               + f"; cost {result.cost[0][0]:.0f} -> {result.cost[-1][1]:.0f}; {result.time_s:.1f} s")
+    return out

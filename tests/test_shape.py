@@ -1,0 +1,236 @@
+"""Per-user hand shape: profiles (files, errors, the template deformation) and shape
+calibration on simulated hands of other proportions (0.85x, 1.15x, a longer middle
+finger), then pose fits on those hands with the calibrated model against the default one."""
+
+import dataclasses
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxhand import ConfigError, FitError
+from jaxhand.fit import FitSettings, fit_frame, pose_errors
+from jaxhand.fit.shape import ShapeSettings, calibrate_shape, describe
+from jaxhand.hand import HandShape, build_hand, default_hand, fingertips, skin
+from jaxhand.hand.profile import (LENGTH_BONES, HandProfile, ShapeParams, hand_dims, load_profile,
+                                  profile_from_model, reshape, save_profile, template_lengths)
+from jaxhand.sim import base_pose, named_pose, render_silhouettes
+
+# The pose fits share test_fit's compile: level 8, default settings.
+LEVEL = 8
+#: Recovered lengths (each digit, the palm, the whole hand) within this fraction.
+LENGTH_TOL = 0.025
+
+
+def _long_middle(f=1.12):
+    s = HandShape()
+    seg = list(s.seg_len)
+    seg[1] = tuple(f * x for x in seg[1])
+    return build_hand(dataclasses.replace(s, seg_len=tuple(seg)))
+
+
+HANDS = {"small": lambda: default_hand(scale=0.85), "large": lambda: default_hand(scale=1.15),
+         "long_middle": _long_middle}
+TRUE_SCALE = {"small": 0.85, "large": 1.15, "long_middle": 1.0}
+
+
+# --------------------------------------------------------------------------- profiles
+
+
+def test_identity_profile_is_the_default_hand(hand):
+    m = HandProfile().model()
+    np.testing.assert_allclose(np.asarray(m.verts), np.asarray(hand.verts), atol=1e-4)
+    np.testing.assert_allclose(np.asarray(m.bone_origin), np.asarray(hand.bone_origin), atol=1e-4)
+    # same topology and static fields: the fits compiled for the default hand serve it
+    assert jax.tree_util.tree_structure(m) == jax.tree_util.tree_structure(hand)
+    assert np.array_equal(m.faces, hand.faces)
+
+
+def test_profile_of_a_built_hand_matches_it():
+    """Deforming the template to a built hand's bone lengths reproduces its joints and
+    lengths, and its surface to within the meshes' ring spacing."""
+    for name in ("large", "long_middle"):
+        true = HANDS[name]()
+        m = profile_from_model(true).model()
+        np.testing.assert_allclose(template_lengths(m), template_lengths(true), rtol=1e-5)
+        np.testing.assert_allclose(np.asarray(m.bone_origin), np.asarray(true.bone_origin), atol=1e-3)
+        from scipy.spatial import cKDTree
+        d, _ = cKDTree(np.asarray(true.verts)).query(np.asarray(m.verts))
+        assert d.mean() < 0.2 and d.max() < 3.0, (name, d.mean(), d.max())
+
+
+def test_reshape_is_differentiable(hand):
+    """d skin / d shape through the deformation: autodiff against central differences."""
+    p0 = jnp.asarray(named_pose("paper-mp30"))
+    c = jnp.asarray(np.random.default_rng(0).normal(size=(hand.n_verts, 3)), jnp.float32)
+
+    def tip_x(q):
+        prm = ShapeParams(q[0], q[1], jnp.zeros(19).at[LENGTH_BONES.index("index_prox")].set(q[2]))
+        return jnp.sum(skin(reshape(hand, prm), p0) * c)
+
+    q = jnp.array([0.05, -0.03, 0.1])
+    g = np.asarray(jax.jit(jax.grad(tip_x))(q))
+    f = jax.jit(tip_x)
+    for k in range(3):
+        e = jnp.zeros(3).at[k].set(1e-2)
+        fd = (float(f(q + e)) - float(f(q - e))) / 2e-2
+        assert abs(fd - g[k]) <= 1e-2 * abs(g[k]) + 1.0, (k, fd, g[k])
+    assert np.abs(g).min() > 10.0  # each parameter moves the surface
+
+
+def test_profile_file_round_trip(tmp_path):
+    true = HANDS["long_middle"]()
+    p = profile_from_model(true)
+    path = save_profile(tmp_path / "hand.json", p)
+    doc = json.loads(path.read_text())
+    assert set(doc["lengths_mm"]) == set(LENGTH_BONES)
+    assert doc["summary_mm"]["digit"]["middle"] == pytest.approx(hand_dims(true)["digit"]["middle"], abs=0.01)
+    q = load_profile(path)
+    np.testing.assert_allclose(q.lengths(), p.lengths(), atol=1e-3)
+    # a partial profile: the unnamed bones are scale x the template's
+    (tmp_path / "part.json").write_text(json.dumps({"scale": 1.1, "lengths_mm": {"index_prox": 50.0}}))
+    r = load_profile(tmp_path / "part.json")
+    L = r.lengths()
+    assert L[LENGTH_BONES.index("index_prox")] == 50.0
+    assert L[LENGTH_BONES.index("ring_prox")] == pytest.approx(1.1 * 42.0, rel=1e-6)
+
+
+@pytest.mark.parametrize("doc, match", [
+    (None, "not found"),
+    ("{not json", "invalid JSON"),
+    ({"scale": 1.0, "sclae": 2}, "unknown key"),
+    ({"lengths_mm": {"index_proximal": 40.0}}, "unknown bone"),
+    ({"scale": float("nan")}, "finite"),
+    ({"lengths_mm": {"index_prox": "long"}}, "finite number"),
+    ({"lengths_mm": {"index_prox": 400.0}}, "not plausible"),
+    ({"side": "both"}, "side"),
+    ({"format": "other/2"}, "format"),
+])
+def test_bad_profiles(tmp_path, doc, match):
+    path = tmp_path / "p.json"
+    if isinstance(doc, dict):
+        path.write_text(json.dumps(doc))
+    elif isinstance(doc, str):
+        path.write_text(doc)
+    with pytest.raises(ConfigError, match=match):
+        load_profile(path)
+
+
+def test_fit_cli_bad_hand_profile(tmp_path, capsys):
+    from jaxhand.fit.__main__ import main
+    (tmp_path / "bad.json").write_text(json.dumps({"scale": 1.0, "palm": 2}))
+    assert main(["--hand", str(tmp_path / "bad.json"), "--out", str(tmp_path / "o")]) == 2
+    assert "unknown key" in capsys.readouterr().err
+    assert main(["--hand", str(tmp_path / "none.json"), "--out", str(tmp_path / "o")]) == 2
+    assert "not found" in capsys.readouterr().err
+
+
+def test_calibrate_shape_bad_input(cams4):
+    m = render_silhouettes(default_hand(), base_pose(), cams4)
+    with pytest.raises(FitError, match="init_poses"):
+        calibrate_shape([m], cams4, np.zeros((2, 31)))
+    with pytest.raises(FitError, match="NaN"):
+        calibrate_shape([m], cams4, np.full(31, np.nan))
+    with pytest.raises(FitError, match="empty"):
+        calibrate_shape([np.zeros_like(m)], cams4, base_pose())
+    with pytest.raises(FitError, match="segments"):
+        ShapeSettings(segments="finger")
+
+
+# --------------------------------------------------------------------------- calibration
+
+
+@pytest.fixture(scope="module")
+def calibrated(cams4):
+    """Each simulated hand calibrated from one frame of the open hand (wrist free)."""
+    out = {}
+    for name, make in HANDS.items():
+        true = make()
+        masks = render_silhouettes(true, named_pose("flat"), cams4)
+        out[name] = (true, calibrate_shape([masks], cams4, base_pose()))
+    return out
+
+
+@pytest.mark.parametrize("name", list(HANDS))
+def test_calibration_recovers_lengths(calibrated, name):
+    true, res = calibrated[name]
+    t, r = hand_dims(true), res.dims
+    rel = {f"digit {k}": r["digit"][k] / t["digit"][k] - 1 for k in t["digit"]}
+    rel["palm"] = r["palm_length"] / t["palm_length"] - 1
+    rel["hand"] = r["hand_length"] / t["hand_length"] - 1
+    bad = {k: round(100 * v, 2) for k, v in rel.items() if abs(v) > LENGTH_TOL}
+    assert not bad, f"{name}: off by more than {100 * LENGTH_TOL}% (in %): {bad}"
+    # the widths (the global scale) are looser: the silhouettes see a finger's breadth
+    # across a few pixels only
+    assert abs(res.profile.scale / TRUE_SCALE[name] - 1) < 0.06, res.profile.scale
+    assert float(np.min(res.inside)) > 0.98
+    assert len(describe(res)) >= 4
+
+
+def test_calibration_sees_the_long_middle_finger(calibrated):
+    """The middle finger's length relative to its neighbours, not just the hand's size."""
+    true, res = calibrated["long_middle"]
+    ratio = lambda d: d["digit"]["middle"] / (0.5 * (d["digit"]["index"] + d["digit"]["ring"]))  # noqa: E731
+    assert ratio(hand_dims(true)) > 1.08 * ratio(hand_dims(default_hand()))  # the test can fail
+    assert ratio(res.dims) == pytest.approx(ratio(hand_dims(true)), rel=0.02)
+
+
+_POSES = ("paper-mp30", "pinch")
+
+
+def _fit_errors(model, true, cams):
+    errs, tips = [], []
+    for name in _POSES:
+        truth = named_pose(name)
+        masks = render_silhouettes(true, truth, cams)
+        res, _ = fit_frame(masks, cams, base_pose(), FitSettings(method="lm", level=LEVEL), model=model)
+        assert res.ok
+        errs.append(float(pose_errors(np.asarray(res.pose), truth)["mean_deg"]))
+        got = np.asarray(fingertips(model, res.pose))
+        want = np.asarray(fingertips(true, jnp.asarray(truth)))
+        tips.append(float(np.linalg.norm(got - want, axis=1).mean()))
+    return np.mean(errs), np.mean(tips)
+
+
+@pytest.fixture(scope="module")
+def default_hand_errors(hand, cams4):
+    return _fit_errors(hand, hand, cams4)
+
+
+@pytest.mark.parametrize("name", list(HANDS))
+def test_pose_error_with_the_calibrated_hand(calibrated, default_hand_errors, hand, cams4, name):
+    """On each simulated hand, fits with its calibrated model are as accurate as fits of
+    the default hand with the default model; the default model on that hand is worse."""
+    true, res = calibrated[name]
+    ref_deg, ref_tip = default_hand_errors
+    cal_deg, cal_tip = _fit_errors(res.model, true, cams4)
+    def_deg, def_tip = _fit_errors(hand, true, cams4)
+    assert cal_deg <= ref_deg + 0.75, (cal_deg, ref_deg)
+    assert cal_tip <= ref_tip + 2.0, (cal_tip, ref_tip)
+    assert def_deg >= cal_deg + 1.5, (def_deg, cal_deg)
+    assert def_tip >= cal_tip + 3.0, (def_tip, cal_tip)
+
+
+def test_cli_calibrate_then_fit_with_the_profile(tmp_path, calibrated, capsys):
+    """``--calibrate-shape`` writes a profile of the capture's hand; ``--hand`` fits with it."""
+    from jaxhand.fit.__main__ import main
+    from jaxhand.io import pose_to_dict, write_json_atomic
+    from jaxhand.sim import simulate_capture
+
+    true = calibrated["large"][0]
+    cap = simulate_capture(tmp_path / "big", pose="flat", model=true)
+    write_json_atomic(tmp_path / "init.json", {"pose": pose_to_dict(base_pose())})
+    assert main(["--capture", str(cap), "--init", str(tmp_path / "init.json"), "--free-wrist", "--level", str(LEVEL),
+                 "--calibrate-shape", "--out", str(tmp_path / "cal")]) == 0
+    printed = capsys.readouterr().out
+    assert "hand length" in printed and "hand_profile.json" in printed
+    prof = load_profile(tmp_path / "cal" / "hand_profile.json")
+    assert prof.model().n_verts == default_hand().n_verts
+    assert hand_dims(prof.model())["hand_length"] == pytest.approx(hand_dims(true)["hand_length"], rel=LENGTH_TOL)
+    cap2 = simulate_capture(tmp_path / "big2", pose="paper-mp30", model=true)
+    assert main(["--capture", str(cap2), "--init", str(tmp_path / "init.json"), "--level", str(LEVEL), "--quiet",
+                 "--hand", str(tmp_path / "cal" / "hand_profile.json"), "--out", str(tmp_path / "fit")]) == 0
+    doc = json.loads((tmp_path / "fit" / "000000.json").read_text())
+    assert doc["errors"]["mean_deg"] < 3.0
