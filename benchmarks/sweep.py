@@ -8,8 +8,9 @@ at level 7, 4 views, method lm, in chunks of 1, 8 and 64 frames, compile time ap
 Two measurements, both on warm (already compiled) programs:
 
 1. **stages**: ms per frame of each stage, looped (one jitted call per frame) and batched
-   (``carve_batch`` + batched field; a ``vmap`` of the fit core over the chunk, sharded over
-   the local devices), per chunk size; compile time of each program measured apart;
+   (``carve_batch`` + batched field; ``jaxhand.fit.fit_batch``'s ``vmap`` of the fit over
+   the chunk, sharded over the local devices), per chunk size; compile time of each
+   program measured apart;
 2. **sweep**: ``jaxhand.sweep.run_sweep`` rows per second (everything: simulation,
    errors, traces, the row log) on the same kind of grid, chunk 1 looped and chunks of
    8 / 64 fully batched.
