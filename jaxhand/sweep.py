@@ -13,7 +13,8 @@ objective variants). A *case* is one (pose, views, degradation, start, level); e
 is fitted by every method.
 
 **Execution.** Frames are simulated and degraded once per (pose, views, degradation),
-carved once per level and fitted by every method and start. Frames of the same shapes go
+carved once per level and start (the field's crop centred on the start pose's hand, as
+``fit_frame``) and fitted by every method. Frames of the same shapes go
 in chunks of ``run.batch``; per stage the chunk is either looped (one jitted call per
 frame) or batched (``carve_batch``; :func:`jaxhand.fit.fit_batch`, a ``vmap`` of the fit,
 sharded over the local devices with ``jax.sharding``). ``auto`` picks by backend, from
@@ -510,7 +511,7 @@ _COLS = [
     ("error", "str", "the exception of the failed stage (simulate / carve / field), else ''"),
     ("n_voxels", "i64", "occupied finest voxels of the carved model"),
     ("t_sim_ms", "f32", "simulate + degrade, per frame (ms; shared by the frame's levels, methods, starts)"),
-    ("t_carve_ms", "f32", "carving, per frame (ms; shared by the frame's methods and starts)"),
+    ("t_carve_ms", "f32", "carving, per frame and start (ms; shared by the frame's methods)"),
     ("t_field_ms", "f32", "distance field, per frame (ms; shared likewise)"),
     ("t_fit_ms", "f32", "the fit, per frame (ms; a batched call's time divided by its frames)"),
     ("t_total_ms", "f32", "t_sim + t_carve + t_field + t_fit (ms): what one fitted frame costs"),
@@ -848,9 +849,34 @@ class _Fields:
         return _stack([self.items[i] for i in idx])
 
 
-def _carve_frames(masks_list, cams, level, cfg, mode, warm: _Warm, vkey, batch: int = 1):
+@functools.lru_cache(maxsize=1)
+def _centre_fn():
+    import jax
+    import jax.numpy as jnp
+    from .hand import skin
+    # The expression of jaxhand.fit.api's crop centre, so that the crop is the same.
+    return jax.jit(lambda model, pose: jnp.mean(skin(model, pose), axis=0))
+
+
+def hand_centres(model, poses) -> list:
+    """The crop centres (3,) (mm) ``fit_frame`` uses for start poses: the mean vertex."""
+    import jax.numpy as jnp
+    f = _centre_fn()
+    return [f(model, jnp.asarray(p, jnp.float32)) for p in poses]
+
+
+@functools.lru_cache(maxsize=1)
+def _field_batch_fn():
+    import jax
+    from .field import build_field
+    return jax.jit(jax.vmap(lambda vm, c: build_field(vm, center=c)))
+
+
+def _carve_frames(masks_list, cams, level, cfg, mode, warm: _Warm, vkey, batch: int = 1, centers=None):
     """Fields of the frames, ``(fields, n_voxels, t_carve, t_field, t_compile, errors)``
-    (per-frame ms; a failed frame has no field and its error text)."""
+    (per-frame ms; a failed frame has no field and its error text). ``centers``: per frame
+    the world point (mm) its field's crop is centred on (as ``fit_frame``: the start pose's
+    hand, :func:`hand_centres`), or None for the voxel model's bounding-box centre."""
     from .carve import carve, carve_batch
     from .field import build_field
     n = len(masks_list)
@@ -863,7 +889,12 @@ def _carve_frames(masks_list, cams, level, cfg, mode, warm: _Warm, vkey, batch: 
             st = np.stack(list(masks_list) + [masks_list[-1]] * (B - n))
             vmb, dt, comp = warm.timed(("carve_batch", vkey, level, B), lambda: carve_batch(
                 st, cams, level=level, center=cfg.center, size=cfg.size))
-            fb, dtf, compf = warm.timed(("field_batch", level, B), lambda: build_field(vmb))
+            if centers is None:
+                fb, dtf, compf = warm.timed(("field_batch", level, B), lambda: build_field(vmb))
+            else:
+                import jax.numpy as jnp
+                C = jnp.stack(list(centers) + [centers[-1]] * (B - n))
+                fb, dtf, compf = warm.timed(("field_batch_c", level, B), lambda: _field_batch_fn()(vmb, C))
             fields = _Fields(n, fb)
             for i in range(n):
                 tc[i], tf[i] = dt / n, dtf / n
@@ -882,7 +913,8 @@ def _carve_frames(masks_list, cams, level, cfg, mode, warm: _Warm, vkey, batch: 
             errs[i] = f"carve: {type(e).__name__}: {e}"
             continue
         try:
-            fields.items[i], tf[i], comp = warm.timed(("field", level), lambda: build_field(vm))
+            c = None if centers is None else centers[i]
+            fields.items[i], tf[i], comp = warm.timed(("field", level, c is None), lambda: build_field(vm, center=c))
             tk[i] += comp
             nvox[i] = int(vm.n_occupied)
         except JaxhandError as e:
@@ -1062,27 +1094,30 @@ def run_sweep(cfg: SweepConfig, out, *, restart: bool = False, model=None, proce
                     t_sim[p] = 0.0
             covs, cov_ms = {}, {}
             for l in range(L):
-                ps_l = sorted({p for (ll, _, _), ps in todo.items() if ll == l for p in ps})
-                if not ps_l:
-                    continue
-                ok_p = [p for p in ps_l if p in masks]
-                fields, nvox, tcv, tfd, tk, errs = _carve_frames([masks[p] for p in ok_p], cams, cfg.levels[l],
-                                                                 cfg, carve_mode, warm, cfg.views[v], batch)
-                per = {p: (i if fields.ok(i) else None, nvox[i], tcv[i], tfd[i], errs[i])
-                       for i, p in enumerate(ok_p)}
-                for i, p in enumerate(ok_p):
-                    t_comp[p] += tk[i]
-                for p in ps_l:
-                    if p not in per:
-                        per[p] = (None, 0, 0.0, 0.0, sim_err[p])
-                for m in range(M):
-                    ms = cfg.methods[m]
-                    for s in range(S):
+                for s in range(S):
+                    ps_ls = sorted({p for m in range(M) for p in todo[(l, m, s)]})
+                    if not ps_ls:
+                        continue
+                    ok_p = [p for p in ps_ls if p in masks]
+                    starts = {p: ctx.start_pose(p, s) for p in ps_ls}
+                    # As fit_frame: each field's crop is centred on its start pose's hand (so
+                    # a frame is carved once per level and start).
+                    fields, nvox, tcv, tfd, tk, errs = _carve_frames(
+                        [masks[p] for p in ok_p], cams, cfg.levels[l], cfg, carve_mode, warm, cfg.views[v], batch,
+                        centers=hand_centres(ctx.model, [starts[p] for p in ok_p]))
+                    per = {p: (i if fields.ok(i) else None, nvox[i], tcv[i], tfd[i], errs[i])
+                           for i, p in enumerate(ok_p)}
+                    for i, p in enumerate(ok_p):
+                        t_comp[p] += tk[i]
+                    for p in ps_ls:
+                        if p not in per:
+                            per[p] = (None, 0, 0.0, 0.0, sim_err[p])
+                    for m in range(M):
+                        ms = cfg.methods[m]
                         ps = todo[(l, m, s)]
                         if not ps:
                             continue
                         good = [p for p in ps if per[p][0] is not None]
-                        starts = {p: ctx.start_pose(p, s) for p in ps}
                         need_cov = ms.method == "lm" and ms.lm.objective == "full" and ms.lm.w_cover > 0
                         if need_cov:
                             from .fit.lm import make_coverage
