@@ -36,7 +36,7 @@ def paper_experiment(model, cams, levels, iters=20):
     for L in levels:
         for method in ("paper", "lm"):
             fs = FitSettings(method=method, level=L, paper=PaperSettings(max_iter=iters),
-                             lm=LMSettings(max_steps=iters, starts=(0.0,)))
+                             lm=LMSettings(max_steps=iters, starts=(0.0,), refine=()))
             fit_frame(masks, cams, base_pose(), fs, model=model)  # warm-up
             res, _ = fit_frame(masks, cams, base_pose(), fs, model=model)
             err = np.abs(np.degrees(np.asarray(res.trace_pose)[:, i] - truth[i]))
@@ -57,20 +57,21 @@ def paper_experiment(model, cams, levels, iters=20):
     return out
 
 
-def random_study(model, cams, level, n, seed=0):
+def random_study(model, cams, level, n, seed=0, forearm=False):
     P = random_poses(n, seed=seed, spread=0.5)
-    print(f"\n== {n} random natural poses (spread 0.5), flat start at the known base, level {level} ==")
+    print(f"\n== {n} random natural poses (spread 0.5), flat start at the known base, level {level}"
+          + (", the silhouettes hold a forearm" if forearm else "") + " ==")
     rows = {}
-    for method in ("paper", "lm"):
+    for method in (("lm",) if forearm else ("paper", "lm")):
         fs = FitSettings(method=method, level=level)
-        m0 = render_silhouettes(model, P[0], cams)
+        m0 = render_silhouettes(model, P[0], cams, forearm=forearm)
         t0 = time.perf_counter()
         fit_frame(m0, cams, base_pose(), fs, model=model)
         compile_s = time.perf_counter() - t0
         errs, tips, ins, its, times, rt = [], [], [], [], [], []
         for truth in P:
             t0 = time.perf_counter()
-            masks = render_silhouettes(model, truth, cams)
+            masks = render_silhouettes(model, truth, cams, forearm=forearm)
             t_sil = (time.perf_counter() - t0) * 1000
             res, _ = fit_frame(masks, cams, base_pose(), fs, model=model, time_silhouettes_ms=t_sil)
             e = pose_errors(np.asarray(res.pose), truth, model)
@@ -116,8 +117,9 @@ def scipy_peer(model, cams, level, n, seed=0):
         p0 = jnp.asarray(base_pose())
         args = _Args(model, field, p0, p0, cov, jnp.zeros((len(cams), cov.points.shape[1]), jnp.int32), w,
                      jnp.float32(s.cover_cap_mm))
-        res_fn = jax.jit(lambda x: residuals(x, args, free=free, objective="full"))
-        jac_fn = jax.jit(jax.jacfwd(lambda x: residuals(x, args, free=free, objective="full")))
+        kw = dict(free=free, objective="full", forearm=s.forearm)
+        res_fn = jax.jit(lambda x: residuals(x, args, **kw))
+        jac_fn = jax.jit(jax.jacfwd(lambda x: residuals(x, args, **kw)))
         ox = jax.jit(lambda p: _solve(model, field, p, p, cov, s, s.max_steps)[0])
         x0 = np.asarray(p0[6:], np.float64)
         res_fn(jnp.asarray(x0, jnp.float32)); jac_fn(jnp.asarray(x0, jnp.float32)); ox(p0).block_until_ready()
@@ -148,6 +150,7 @@ def main():
     ap.add_argument("--n", type=int, default=50, help="random poses")
     ap.add_argument("--levels", default="7,8")
     ap.add_argument("--peer-n", type=int, default=5)
+    ap.add_argument("--forearm-n", type=int, default=10, help="random poses whose silhouettes hold a forearm")
     ap.add_argument("--out", default=None, help="write the figures as JSON here")
     a = ap.parse_args()
     levels = [int(x) for x in a.levels.split(",")]
@@ -155,6 +158,8 @@ def main():
     print(f"jax {jax.__version__} on {jax.devices()[0].platform}; 4 views 640x480; hand {model.n_verts} vertices")
     out = {"paper_experiment": paper_experiment(model, cams, levels)}
     out["random"] = {L: random_study(model, cams, L, a.n) for L in levels[:1]}
+    if a.forearm_n:
+        out["random_forearm"] = random_study(model, cams, levels[0], a.forearm_n, forearm=True)
     out["scipy_peer"] = scipy_peer(model, cams, levels[0], a.peer_n)
     if a.out:
         from jaxhand.io import write_json_atomic

@@ -27,6 +27,11 @@ class Config:
     scene_rig: str = "4view"
 
 
+def _frozen(v):
+    """TOML arrays (nested too) as tuples: settings are hashable (static in ``jax.jit``)."""
+    return tuple(_frozen(x) for x in v) if isinstance(v, list) else v
+
+
 def _build(cls, table: dict, where: str):
     names = {f.name: f for f in dataclasses.fields(cls)}
     kw = {}
@@ -35,7 +40,7 @@ def _build(cls, table: dict, where: str):
             close = difflib.get_close_matches(k, names, n=1)
             hint = f"; did you mean {close[0]!r}?" if close else ""
             raise ConfigError(f"{where}: unknown key {k!r}{hint} (allowed: {sorted(names)})")
-        kw[k] = tuple(v) if isinstance(v, list) else v
+        kw[k] = _frozen(v)
     try:
         return cls(**kw)
     except (TypeError, ValueError) as e:

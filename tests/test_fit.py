@@ -80,9 +80,16 @@ def test_literal_torque_rigid_vertex_formula(hand):
 
 
 def test_lm_recovers_paper_mp10_level8(hand, cams4, scene):
-    """Regression guard at the accuracy reached (index MP within 3 deg; the issue's
-    target is 2 deg, not yet met: see docs/fitting.md)."""
+    """The paper's experiment as the paper ran it (flat start, known base, 20 iterations,
+    one start): index MP within 2 deg (measured 0.6). The default multi-start settings,
+    made for curled poses, end a little further from this nearly flat one (measured 2.2,
+    guarded at 3)."""
     truth, masks = scene
+    i = DOF_INDEX["index_mp_flex"]
+    paper_like = FitSettings(method="lm", level=LEVEL, lm=LMSettings(starts=(0.0,), refine=(), max_steps=20))
+    res, _ = fit_frame(masks, cams4, base_pose(), paper_like, model=hand)
+    assert res.ok and int(res.iterations) <= 20
+    assert abs(np.degrees(float(res.pose[i] - truth[i]))) < 2.0
     res, _ = fit_frame(masks, cams4, base_pose(), FitSettings(method="lm", level=LEVEL), model=hand)
     assert res.ok
     err = abs(np.degrees(float(res.pose[DOF_INDEX["index_mp_flex"]] - truth[DOF_INDEX["index_mp_flex"]])))
@@ -109,8 +116,9 @@ def test_paper_method_on_paper_mp10_level8(hand, cams4, scene):
 
 
 def test_lm_random_poses_level8(hand, cams4):
-    """Regression guard at the accuracy reached on natural poses from a flat start
-    (targets of the issue: mean 3, p95 8 deg, tips 5 mm; reached: see benchmarks/fit.py)."""
+    """Natural poses from a flat start at the known base: the issue's targets for the mean
+    (3 deg) and the fingertips (5 mm); the 95th percentile is guarded at 10 deg (target 8;
+    measured 9.0 on these three poses, 8.7 on benchmarks/fit.py's twelve)."""
     P = random_poses(3, seed=7, spread=0.5)
     errs, tips = [], []
     for truth in P:
@@ -121,10 +129,10 @@ def test_lm_random_poses_level8(hand, cams4):
         tips.append(float(e["tip_mm"]))
     errs = np.concatenate(errs)
     print(f"mean {errs.mean():.2f} p95 {np.percentile(errs, 95):.2f} tips {np.mean(tips):.2f}")
-    # measured here: mean 4.8, p95 11.4 deg, tips 7.6 mm (seed 7); the guard sits above
-    assert errs.mean() <= 6.0, errs.mean()
-    assert np.percentile(errs, 95) <= 14.0, np.percentile(errs, 95)
-    assert np.mean(tips) <= 9.0, np.mean(tips)
+    # measured here: mean 2.91, p95 9.02 deg, tips 1.31 mm (seed 7)
+    assert errs.mean() <= 3.0, errs.mean()
+    assert np.percentile(errs, 95) <= 10.0, np.percentile(errs, 95)
+    assert np.mean(tips) <= 5.0, np.mean(tips)
 
 
 def test_objectives_both_run(hand, field7, scene, cams4):
@@ -135,8 +143,10 @@ def test_objectives_both_run(hand, field7, scene, cams4):
         cov = make_coverage(scene[1], cams4) if obj == "full" else None
         r = fit_lm(hand, F, base_pose(), s, coverage=cov)
         assert r.ok and r.method == "lm"
-        # full: the batched start hypotheses' best trace, then the polish
-        n = s.max_steps + 1 if obj == "paper" else (s.start_steps + 1) + s.max_steps + 1
+        # full: the batched start hypotheses' best trace, the polish, then the refine
+        # round's best hypothesis and its polish
+        n = s.max_steps + 1 if obj == "paper" else (
+            (s.start_steps + 1) + (s.max_steps + 1) + (s.refine_steps + 1) + (s.refine_polish + 1))
         assert np.asarray(r.trace_cost).shape == (n,)
         assert float(r.trace_cost[-1]) <= float(r.trace_cost[0])
         costs[obj] = r

@@ -74,10 +74,15 @@ class LMSettings:
     degree), ``w_cover`` coverage: every silhouette contour sample should have a projected
     hand vertex near it (mm at the workspace, robustly capped at ``cover_cap_mm``), ``w_prior`` a weak pull toward the start pose
     (per degree), ``w_couple`` the DIP ≈ ⅔ PIP coupling (per degree). ``max_steps`` caps LM iterations (static); ``rtol``/``atol`` stop it.
-    ``starts``: curl fractions of the start hypotheses (objective ``full``): every digit's
-    flexion DOFs moved that fraction toward their upper limit; all are solved in one batch
-    for ``start_steps`` steps, each digit keeps the hypothesis that explains its own data
-    best, and the combination is polished for ``max_steps``. One entry = a single start.
+    ``starts``: the start hypotheses (objective ``full``), each a curl fraction (every
+    digit's flexion DOFs moved that fraction of their upper limit) or a pair ``(proximal,
+    distal)`` (finger MP and thumb CM/MP by the first, PIP/DIP and thumb IP by the
+    second); all are solved in one batch for ``start_steps`` steps, each digit keeps the
+    hypothesis that explains its own data best, and the combination is polished for
+    ``max_steps``. One entry = a single start. ``refine``: a second round of the same kind
+    around the polished pose (offsets, negative = open; the pose itself is kept as a
+    hypothesis), ``refine_steps`` per hypothesis and ``refine_polish`` for the polish; ``()``
+    switches it off.
     ``forearm``: the coverage term may explain contour samples by a forearm stub rigid
     with the wrist (:mod:`jaxhand.hand.forearm`), so a forearm in the silhouettes does not
     pull the palm or the thumb (harmless without one: no samples lie there).
@@ -89,20 +94,31 @@ class LMSettings:
     w_cover: float = 0.3
     w_prior: float = 0.05
     w_couple: float = 0.3
-    starts: tuple = (0.0, 0.25, 0.5, 0.75)
-    start_steps: int = 12
+    starts: tuple = ((0.0, 0.0), (0.5, 0.0), (0.0, 0.5), (0.5, 0.5), (0.25, 0.75), (0.75, 0.75))
+    start_steps: int = 8
     cover_cap_mm: float = 12.0
     max_steps: int = 30
     rtol: float = 1e-4
     atol: float = 1e-4
     freeze_wrist: bool = True
     forearm: bool = True
+    refine: tuple = ((0.15, 0.0), (-0.15, 0.0), (0.0, 0.15), (0.0, -0.15))
+    refine_steps: int = 8
+    refine_polish: int = 15
 
     def __post_init__(self):
         if self.objective not in ("paper", "full"):
             raise FitError(f"LMSettings.objective must be 'paper' or 'full', got {self.objective!r}")
         if self.max_steps < 1:
             raise FitError(f"LMSettings.max_steps must be >= 1, got {self.max_steps}")
+        for key in ("starts", "refine"):
+            for c in getattr(self, key):
+                pair = isinstance(c, tuple) and len(c) == 2 and all(isinstance(x, (int, float)) for x in c)
+                if not (isinstance(c, (int, float)) or pair):
+                    raise FitError(f"LMSettings.{key}: every entry is a curl fraction or a pair "
+                                   f"(proximal, distal), got {c!r}")
+        if not self.starts:
+            raise FitError("LMSettings.starts must hold at least one start")
 
 
 class FitResult(eqx.Module):

@@ -354,42 +354,62 @@ _DIGIT_DOFS = (tuple(range(6, 11)),) + tuple(tuple(range(11 + 5 * k, 16 + 5 * k)
 
 
 def _curl_start(model, pose0, c):
-    """``pose0`` with every flexion DOF moved a fraction ``c`` toward its upper limit."""
-    flex = jnp.asarray([DOF_INDEX[n] for n in _FLEX_NAMES])
-    hi = model.upper[flex]
-    return pose0.at[flex].set(jnp.clip(pose0[flex] + c * hi, model.lower[flex], hi))
+    """``pose0`` with every flexion DOF moved a fraction ``c`` of its upper limit (a
+    number), or ``c = (a, b)``: the proximal flexions (finger MP, thumb CM abduction and
+    MP) by ``a`` and the distal ones (PIP, DIP, thumb IP) by ``b``."""
+    a, b = (c, c) if isinstance(c, (int, float)) else (float(c[0]), float(c[1]))
+    out = pose0
+    for names, frac in ((_PROXIMAL, a), (_DISTAL, b)):
+        if frac:
+            flex = jnp.asarray([DOF_INDEX[n] for n in names])
+            hi = model.upper[flex]
+            out = out.at[flex].set(jnp.clip(pose0[flex] + frac * hi, model.lower[flex], hi))
+    return out
 
 
-_FLEX_NAMES = tuple([f"{f}_{j}" for f in FINGERS for j in ("mp_flex", "pip_flex", "dip_flex")]
-                    + ["thumb_cm_abd", "thumb_mp_flex", "thumb_ip_flex"])
+_PROXIMAL = tuple([f"{f}_mp_flex" for f in FINGERS] + ["thumb_cm_abd", "thumb_mp_flex"])
+_DISTAL = tuple([f"{f}_{j}" for f in FINGERS for j in ("pip_flex", "dip_flex")] + ["thumb_ip_flex"])
+
+
+def _hypotheses_round(model, field, center, prior, cover, settings, curls, hsteps, polish_steps):
+    """Every digit curled by each entry of ``curls`` from ``center`` (see
+    :func:`_curl_start`), solved in one batch for ``hsteps``; per digit the hypothesis that
+    explains that digit's data best; the combination polished for ``polish_steps``.
+    Returns the pose and the traces (the best hypothesis's rows, then the polish's)."""
+    starts = jnp.stack([_curl_start(model, center, c) for c in curls])
+    hp, htp, htc, htr, hit, _ = jax.vmap(
+        lambda s0: _solve(model, field, s0, prior, cover, settings, hsteps))(starts)
+    costs = jax.vmap(lambda p: _digit_costs(model, field, p, cover, settings))(hp)  # (K, 5)
+    best_total = jnp.argmin(htc[:, -1])
+    combined = hp[best_total]
+    pick = jnp.argmin(costs, axis=0)  # (5,)
+    for k, dofs in enumerate(_DIGIT_DOFS):
+        idx = jnp.asarray(dofs)
+        combined = combined.at[idx].set(hp[pick[k]][idx])
+    pose, tp2, tc2, tr2, it2, done = _solve(model, field, combined, prior, cover, settings, polish_steps)
+    return (pose, jnp.concatenate([htp[best_total], tp2]), jnp.concatenate([htc[best_total], tc2]),
+            jnp.concatenate([htr[best_total], tr2]), hit[best_total] + it2, done)
 
 
 @functools.partial(jax.jit, static_argnames=("settings",))
 def _lm_core(model, field, pose0, cover, settings: LMSettings):
     curls = tuple(settings.starts) if settings.objective == "full" else (0.0,)
     if len(curls) == 1:
-        start = _curl_start(model, pose0, curls[0]) if curls[0] else pose0
+        start = _curl_start(model, pose0, curls[0])
         pose, tp, tc, tr, it, done = _solve(model, field, start, pose0, cover, settings, settings.max_steps)
     else:
         # Hypotheses: every digit curled by each fraction, solved in one batch; then per
-        # digit the hypothesis that explains that digit's data best, and a final polish.
-        starts = jnp.stack([_curl_start(model, pose0, c) for c in curls])
-        hs = settings.start_steps
-        hp, htp, htc, htr, hit, _ = jax.vmap(
-            lambda s0: _solve(model, field, s0, pose0, cover, settings, hs))(starts)
-        costs = jax.vmap(lambda p: _digit_costs(model, field, p, cover, settings))(hp)  # (K, 5)
-        best_total = jnp.argmin(htc[:, -1])
-        combined = hp[best_total]
-        pick = jnp.argmin(costs, axis=0)  # (5,)
-        for k, dofs in enumerate(_DIGIT_DOFS):
-            idx = jnp.asarray(dofs)
-            combined = combined.at[idx].set(hp[pick[k]][idx])
-        pose, tp2, tc2, tr2, it2, done = _solve(model, field, combined, pose0, cover, settings,
-                                                settings.max_steps)
-        tp = jnp.concatenate([htp[best_total], tp2])
-        tc = jnp.concatenate([htc[best_total], tc2])
-        tr = jnp.concatenate([htr[best_total], tr2])
-        it = hit[best_total] + it2
+        # digit the hypothesis that explains that digit's data best, and a polish.
+        pose, tp, tc, tr, it, done = _hypotheses_round(model, field, pose0, pose0, cover, settings, curls,
+                                                       settings.start_steps, settings.max_steps)
+    if settings.objective == "full" and settings.refine:
+        # A second round around the result: digits that settled in a wrong valley (bent at
+        # the wrong joint, curled too far) get nearby alternatives.
+        pose, tp2, tc2, tr2, it2, done = _hypotheses_round(
+            model, field, pose, pose0, cover, settings, ((0.0, 0.0),) + tuple(settings.refine),
+            settings.refine_steps, settings.refine_polish)
+        tp, tc, tr = jnp.concatenate([tp, tp2]), jnp.concatenate([tc, tc2]), jnp.concatenate([tr, tr2])
+        it = it + it2
     ok = jnp.all(jnp.isfinite(pose)) & jnp.all(jnp.isfinite(tc))
     return pose, tp, tc, tr, it, done, ok
 

@@ -150,7 +150,7 @@ def track(frames: Iterable, cameras, init_pose, settings: FitSettings = FitSetti
     ts = tsettings
     lm_full = dataclasses.replace(settings.lm, freeze_wrist=not ts.free_wrist)
     starts = (0.0, ts.curl, -ts.curl) if ts.curl > 0 else (0.0,)
-    lm_warm = dataclasses.replace(lm_full, starts=starts, start_steps=ts.hyp_steps, max_steps=ts.steps,
+    lm_warm = dataclasses.replace(lm_full, starts=starts, refine=(), start_steps=ts.hyp_steps, max_steps=ts.steps,
                                   w_prior=ts.smooth)
     need_cov = settings.lm.objective == "full" and settings.lm.w_cover > 0
     out: list[TrackFrame] = []
