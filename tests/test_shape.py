@@ -180,8 +180,8 @@ def test_calibration_sees_the_long_middle_finger(calibrated):
 _POSES = ("paper-mp30", "pinch")
 
 
-def _fit_errors(model, true, cams):
-    errs, tips = [], []
+def _fit_errors(model, true, cams, per_tip=False):
+    errs, tips, per = [], [], []
     for name in _POSES:
         truth = named_pose(name)
         masks = render_silhouettes(true, truth, cams)
@@ -191,6 +191,9 @@ def _fit_errors(model, true, cams):
         got = np.asarray(fingertips(model, res.pose))
         want = np.asarray(fingertips(true, jnp.asarray(truth)))
         tips.append(float(np.linalg.norm(got - want, axis=1).mean()))
+        per.append(np.linalg.norm(got - want, axis=1))
+    if per_tip:
+        return np.mean(errs), np.mean(tips), np.mean(per, axis=0)
     return np.mean(errs), np.mean(tips)
 
 
@@ -205,12 +208,19 @@ def test_pose_error_with_the_calibrated_hand(calibrated, default_hand_errors, ha
     the default hand with the default model; the default model on that hand is worse."""
     true, res = calibrated[name]
     ref_deg, ref_tip = default_hand_errors
-    cal_deg, cal_tip = _fit_errors(res.model, true, cams4)
-    def_deg, def_tip = _fit_errors(hand, true, cams4)
+    cal_deg, cal_tip, cal_per = _fit_errors(res.model, true, cams4, per_tip=True)
+    def_deg, def_tip, def_per = _fit_errors(hand, true, cams4, per_tip=True)
     assert cal_deg <= ref_deg + 0.75, (cal_deg, ref_deg)
     assert cal_tip <= ref_tip + 2.0, (cal_tip, ref_tip)
-    assert def_deg >= cal_deg + 1.5, (def_deg, cal_deg)
-    assert def_tip >= cal_tip + 3.0, (def_tip, cal_tip)
+    # The control: the default model on this hand is clearly worse.
+    if name == "long_middle":
+        # One finger 12 % longer shows at its own fingertip; the fitter bends the default
+        # model's joints toward it, so its joint angles are only a little worse (measured
+        # 2.0 against 1.7 deg) and the five-tip mean moves by ~2 mm.
+        assert def_per[2] >= cal_per[2] + 6.0, (def_per, cal_per)
+    else:
+        assert def_deg >= cal_deg + 1.5, (def_deg, cal_deg)
+        assert def_tip >= cal_tip + 3.0, (def_tip, cal_tip)
 
 
 def test_cli_calibrate_then_fit_with_the_profile(tmp_path, calibrated, capsys):

@@ -23,7 +23,7 @@ from .common import FitResult, LMSettings, PaperSettings, check_pose
 from .lm import fit_lm, make_coverage
 from .paper import fit_paper
 
-__all__ = ["FitSettings", "fit_frame", "METHODS"]
+__all__ = ["FitSettings", "fit_frame", "carve_and_field", "hand_centre", "METHODS"]
 
 METHODS = ("paper", "lm")
 
@@ -49,9 +49,26 @@ class FitSettings:
 
 
 @jax.jit
-def _hand_centre(model, pose):
+def hand_centre(model, pose):
+    """Mean of the posed hand's vertices (3,) (mm): where the field's crop is centred."""
     from ..hand import skin
     return jnp.mean(skin(model, pose), axis=0)
+
+
+def carve_and_field(masks, cameras: Sequence[Camera], settings: FitSettings, *, center=None):
+    """Carve ``masks`` and build the field, timed: ``(voxel_model, field, {"carve": ms,
+    "field": ms})``. ``center``: where to centre the field's crop (the expected hand
+    centre, :func:`hand_centre` of the start pose), so that a forearm in the silhouettes
+    runs off the crop's border instead of pulling the crop off the fingers; ``None``: the
+    voxel model's bounding box."""
+    t0 = time.perf_counter()
+    vm = carve(np.asarray(masks), cameras, level=settings.level, center=settings.center, size=settings.size)
+    jax.block_until_ready(vm)
+    t_carve = _ms(t0)
+    t0 = time.perf_counter()
+    field = build_field(vm, center=center)
+    jax.block_until_ready(field)
+    return vm, field, {"carve": t_carve, "field": _ms(t0)}
 
 
 def _ms(t0):
@@ -71,16 +88,8 @@ def fit_frame(masks, cameras: Sequence[Camera], init_pose, settings: FitSettings
     model = model or default_hand()
     p0 = check_pose(init_pose, "init_pose")
     masks = np.asarray(masks)
-    t0 = time.perf_counter()
-    vm = carve(masks, cameras, level=settings.level, center=settings.center, size=settings.size)
-    jax.block_until_ready(vm)
-    t_carve = _ms(t0)
-    t0 = time.perf_counter()
-    # The crop is centred on the start pose's hand, so a forearm in the silhouettes runs
-    # off the crop's border instead of pulling the crop off the fingers.
-    field = build_field(vm, center=_hand_centre(model, p0))
-    jax.block_until_ready(field)
-    t_field = _ms(t0)
+    vm, field, t = carve_and_field(masks, cameras, settings, center=hand_centre(model, p0))
+    t_carve, t_field = t["carve"], t["field"]
     t0 = time.perf_counter()
     if settings.method == "paper":
         res = fit_paper(model, field, p0, settings.paper)

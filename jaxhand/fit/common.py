@@ -94,7 +94,7 @@ class LMSettings:
     w_cover: float = 0.3
     w_prior: float = 0.05
     w_couple: float = 0.3
-    starts: tuple = ((0.0, 0.0), (0.5, 0.0), (0.0, 0.5), (0.5, 0.5), (0.25, 0.75), (0.75, 0.75))
+    starts: tuple = ((0.0, 0.0), (0.25, 0.25), (0.5, 0.0), (0.0, 0.5), (0.5, 0.5), (0.25, 0.75), (0.75, 0.75))
     start_steps: int = 8
     cover_cap_mm: float = 12.0
     max_steps: int = 30

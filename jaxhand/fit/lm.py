@@ -334,20 +334,33 @@ def _solve(model, field, pose0, prior, cover, settings: LMSettings, max_steps: i
     return tp[-1], tp, tc, tr, jnp.clip(it, 0, max_steps), done
 
 
-def _digit_costs(model, field, pose, cover, settings):
-    """Per digit (thumb, index, middle, ring, little) data cost of ``pose``: squared
-    outside distances of the digit's vertices plus squared coverage residuals of the
-    contour samples whose nearest candidate is on that digit."""
-    v = skin(model, pose)
+def _digit_costs(model, field, hp, cover, settings):
+    """Per hypothesis and digit (thumb, index, middle, ring, little) data cost (K, 5) of
+    the hypotheses ``hp`` (K, 31): squared outside distances of the digit's vertices plus
+    squared coverage residuals of the contour samples *attributed* to the digit.
+
+    A sample is attributed to the digit that explains it best in any hypothesis (the
+    digit of its nearest candidate in the hypothesis where it is nearest), the same for
+    every hypothesis: a digit curled into the palm's hull then pays for the silhouette it
+    leaves unexplained (attributing by each hypothesis' own nearest candidate would give
+    that digit no samples and a cost near zero)."""
     part = jnp.asarray(model.part)
-    d = settings.w_out * outside_distance(field, v)
-    c_out = jax.ops.segment_sum(d * d, part, num_segments=7)
-    cand = coverage_candidates(model, pose, v, settings.forearm)
-    assign = assign_contours(cover, cand)
-    rc = (settings.w_cover * _coverage_residuals(cover, cand, assign, settings.cover_cap_mm)) ** 2
-    pc = jnp.asarray(candidate_parts(model, settings.forearm))[assign]
-    c_cov = jax.ops.segment_sum(rc.reshape(-1), pc.reshape(-1), num_segments=7)
-    return (c_out + c_cov)[1:6]
+    cpart = jnp.asarray(candidate_parts(model, settings.forearm))
+
+    def one(pose):
+        v = skin(model, pose)
+        d = settings.w_out * outside_distance(field, v)
+        c_out = jax.ops.segment_sum(d * d, part, num_segments=7)
+        cand = coverage_candidates(model, pose, v, settings.forearm)
+        assign = assign_contours(cover, cand)
+        rc = settings.w_cover * _coverage_residuals(cover, cand, assign, settings.cover_cap_mm)
+        return c_out, rc, cpart[assign].reshape(-1)
+
+    c_out, rc, owner = jax.vmap(one)(hp)  # (K, 7), (K, S), (K, S)
+    best = jnp.argmin(rc, axis=0)  # (S,) the hypothesis explaining each sample best
+    attr = jnp.take_along_axis(owner, best[None], axis=0)[0]
+    onehot = jax.nn.one_hot(attr, 7, dtype=rc.dtype)  # (S, 7)
+    return (c_out + (rc * rc) @ onehot)[:, 1:6]
 
 
 _DIGIT_DOFS = (tuple(range(6, 11)),) + tuple(tuple(range(11 + 5 * k, 16 + 5 * k)) for k in range(4))
@@ -379,7 +392,7 @@ def _hypotheses_round(model, field, center, prior, cover, settings, curls, hstep
     starts = jnp.stack([_curl_start(model, center, c) for c in curls])
     hp, htp, htc, htr, hit, _ = jax.vmap(
         lambda s0: _solve(model, field, s0, prior, cover, settings, hsteps))(starts)
-    costs = jax.vmap(lambda p: _digit_costs(model, field, p, cover, settings))(hp)  # (K, 5)
+    costs = _digit_costs(model, field, hp, cover, settings)  # (K, 5)
     best_total = jnp.argmin(htc[:, -1])
     combined = hp[best_total]
     pick = jnp.argmin(costs, axis=0)  # (5,)

@@ -29,12 +29,11 @@ import time
 from typing import Callable, Iterable, NamedTuple
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
-from ..carve import carve
-from ..field import build_field
 from ..hand import HandModel, default_hand
-from .api import FitSettings
+from .api import FitSettings, carve_and_field, hand_centre
 from .common import FitResult, check_pose
 from .lm import fit_lm, make_coverage
 
@@ -98,33 +97,27 @@ class _Prepared(NamedTuple):
     times: dict
 
 
-def _prepare(item, cameras, settings: FitSettings) -> _Prepared:
+def _prepare(item, cameras, settings: FitSettings, center) -> _Prepared:
     name, masks, *rest = item
     t_sil = float(rest[0]) if rest else 0.0
     masks = np.asarray(masks)
-    t0 = time.perf_counter()
-    vm = carve(masks, cameras, level=settings.level, center=settings.center, size=settings.size)
-    jax.block_until_ready(vm)
-    t_carve = _ms(t0)
-    t0 = time.perf_counter()
-    field = build_field(vm)
-    jax.block_until_ready(field)
-    return _Prepared(name, masks, vm, field, {"silhouettes": t_sil, "carve": t_carve, "field": _ms(t0)})
+    vm, field, t = carve_and_field(masks, cameras, settings, center=center)
+    return _Prepared(name, masks, vm, field, {"silhouettes": t_sil, **t})
 
 
-def _prepared_frames(frames, cameras, settings, ahead: int):
+def _prepared_frames(frames, cameras, settings, ahead: int, center=None):
     """The frames carved and with their fields, in order; ``ahead`` frames are prepared in
     one background thread while the caller fits (the iterable is consumed in that thread)."""
     it = iter(frames)
     if ahead <= 0:
         for item in it:
-            yield _prepare(item, cameras, settings)
+            yield _prepare(item, cameras, settings, center)
         return
     done = object()
 
     def nxt():
         item = next(it, done)
-        return done if item is done else _prepare(item, cameras, settings)
+        return done if item is done else _prepare(item, cameras, settings, center)
 
     with concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="jaxhand-track") as ex:
         queue = [ex.submit(nxt) for _ in range(ahead)]
@@ -155,7 +148,10 @@ def track(frames: Iterable, cameras, init_pose, settings: FitSettings = FitSetti
     need_cov = settings.lm.objective == "full" and settings.lm.w_cover > 0
     out: list[TrackFrame] = []
     prev, costs = None, []
-    for p in _prepared_frames(frames, cameras, settings, ts.prefetch):
+    # Every frame's crop is centred on the start pose's hand (a sequence's hand moves a
+    # few cm; the crop is 384 mm): a forearm in the silhouettes runs off its border.
+    centre = hand_centre(model, jnp.asarray(pose0))
+    for p in _prepared_frames(frames, cameras, settings, ts.prefetch, centre):
         t0 = time.perf_counter()
         cov = make_coverage(p.masks, cameras, settings.center) if need_cov else None
         reason = "first" if prev is None else ""
