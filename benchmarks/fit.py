@@ -68,7 +68,7 @@ def random_study(model, cams, level, n, seed=0, forearm=False):
         t0 = time.perf_counter()
         fit_frame(m0, cams, base_pose(), fs, model=model)
         compile_s = time.perf_counter() - t0
-        errs, tips, ins, its, times, rt = [], [], [], [], [], []
+        errs, tips, ins, its, times = [], [], [], [], []
         for truth in P:
             t0 = time.perf_counter()
             masks = render_silhouettes(model, truth, cams, forearm=forearm)
@@ -100,7 +100,6 @@ def scipy_peer(model, cams, level, n, seed=0):
     (objective 'full' with one start, the same static assignment rule), same starts."""
     from scipy.optimize import least_squares
 
-    import optimistix as optx
     from jaxhand.fit.lm import _solve
 
     P = random_poses(n, seed=seed + 1, spread=0.5)

@@ -271,3 +271,21 @@ def test_field_crop_centre(cams4, scene):
                                np.asarray(field_distance(b, pts, signed=True)), atol=1e-4)
     with pytest.raises(JaxhandError, match="center"):
         build_field(vm, center=[0.0, np.nan, 0.0])
+
+
+def test_config_nested_arrays_and_unknown_keys(tmp_path):
+    """TOML arrays of arrays (start pairs) become hashable tuples (the settings are static
+    in jax.jit); a misspelt key is refused with the closest valid one."""
+    from jaxhand import ConfigError
+    from jaxhand.config import load_config
+    p = tmp_path / "c.toml"
+    p.write_text('[lm]\nstarts = [[0.0, 0.0], [0.5, 0.25]]\nrefine = []\n')
+    lm = load_config(p).fit.lm
+    assert lm.starts == ((0.0, 0.0), (0.5, 0.25)) and lm.refine == ()
+    hash(lm)
+    p.write_text('[lm]\nstart_step = 3\n')
+    with pytest.raises(ConfigError, match="start_steps"):
+        load_config(p)
+    p.write_text('[lm]\nstarts = [[0.0, 0.0, 1.0]]\n')
+    with pytest.raises(JaxhandError, match="pair"):
+        load_config(p)

@@ -16,7 +16,7 @@ import numpy as np
 
 from ..camera import Camera
 from ..carve import carve
-from ..errors import FitError, JaxhandError
+from ..errors import FitError
 from ..field import build_field
 from ..hand import HandModel, default_hand
 from .common import FitResult, LMSettings, PaperSettings, check_pose

@@ -282,7 +282,6 @@ def _solve(model, field, pose0, prior, cover, settings: LMSettings, max_steps: i
     free = free_dofs(settings.freeze_wrist)
     w = jnp.array([settings.w_out, settings.w_limit, settings.w_cover, settings.w_prior,
                    settings.w_couple], jnp.float32)
-    full = settings.objective == "full"
     cap = jnp.asarray(settings.cover_cap_mm, jnp.float32)
     n_views, n_pts = cover.points.shape[:2]
     no_assign = jnp.zeros((n_views, n_pts), jnp.int32)
