@@ -114,7 +114,7 @@ def scipy_peer(model, cams, level, n, seed=0):
         field = build_field(vm)
         cov = make_coverage(masks, cams)
         p0 = jnp.asarray(base_pose())
-        args = _Args(model, field, p0, p0, cov, jnp.zeros((len(cams), cov.points.shape[1]), jnp.int32), w,
+        args = _Args(model, field, p0, p0, cov, w,
                      jnp.float32(s.cover_cap_mm))
         kw = dict(free=free, objective="full", forearm=s.forearm)
         res_fn = jax.jit(lambda x: residuals(x, args, **kw))

@@ -153,7 +153,6 @@ class _Args(eqx.Module):
     base: jnp.ndarray  # (31,) pose the free DOFs are written into
     prior: jnp.ndarray  # (31,) start pose for the prior
     cover: Coverage
-    assign: jnp.ndarray  # (N, N_CONTOUR) nearest vertex of each contour sample
     w: jnp.ndarray  # (5,) weights: out, limit, cover, prior, couple
     cap: jnp.ndarray  # coverage cap (mm)
 
@@ -163,26 +162,11 @@ def _pose_of(x, args: _Args, free):
 
 
 def residuals(x, args: _Args, *, free, objective, forearm=False):
-    """The residual vector for the free DOFs ``x``; concatenated groups (see module)."""
-    pose = _pose_of(x, args, free)
-    v = skin(args.model, pose)
-    r = [args.w[0] * outside_distance(args.field, v)]
-    if objective == "full":
-        lo, hi = args.model.lower[6:], args.model.upper[6:]
-        th = pose[6:]
-        r.append(args.w[1] * _DEG * (jax.nn.relu(th - hi) + jax.nn.relu(lo - th)))
-        cand = coverage_candidates(args.model, pose, v, forearm)
-        assign = assign_contours(args.cover, jax.lax.stop_gradient(cand))
-        r.append(args.w[2] * _coverage_residuals(args.cover, cand, assign, args.cap))
-        # Scaled by 90 deg / range: small-range DOFs (the index/middle CM flexion) stay
-        # near the start unless the data insist; they would otherwise trade with the MP.
-        rng_deg = _DEG * (args.model.upper[6:] - args.model.lower[6:])
-        r.append(args.w[3] * _DEG * (pose[6:] - args.prior[6:]) * (90.0 / rng_deg))
-        # DIP-PIP coupling of real fingers (DIP ~ 2/3 PIP): a soft anatomical prior.
-        pip = pose[jnp.asarray(_PIP)]
-        dip = pose[jnp.asarray(_DIP)]
-        r.append(args.w[4] * _DEG * (dip - (2.0 / 3.0) * pip))
-    return jnp.concatenate(r)
+    """The residual vector for the free DOFs ``x``; concatenated groups (see module). The
+    values of :func:`residuals_and_jacobian` (its Jacobian is dead code here and is
+    removed under ``jit``); ``jax.jacfwd`` of this is the reference the explicit Jacobian
+    is tested against."""
+    return residuals_and_jacobian(x, args, free=free, objective=objective, forearm=forearm)[0]
 
 
 def _project_jac(cov: Coverage, pts):
@@ -283,32 +267,27 @@ def _solve(model, field, pose0, prior, cover, settings: LMSettings, max_steps: i
     w = jnp.array([settings.w_out, settings.w_limit, settings.w_cover, settings.w_prior,
                    settings.w_couple], jnp.float32)
     cap = jnp.asarray(settings.cover_cap_mm, jnp.float32)
-    n_views, n_pts = cover.points.shape[:2]
-    no_assign = jnp.zeros((n_views, n_pts), jnp.int32)
-
     res = _explicit_fn(free, settings.objective, settings.forearm)
 
     def fn(x, a):
         return res(x, a), None
 
-    def make_args(x):
-        return _Args(model, field, pose0, prior, cover, no_assign, w, cap)
+    args = _Args(model, field, pose0, prior, cover, w, cap)
 
     solver = optx.LevenbergMarquardt(rtol=settings.rtol, atol=settings.atol,
                                      linear_solver=lx.Normal(lx.Cholesky()))
     tags = frozenset()
     x0 = pose0[jnp.asarray(free)]
-    args0 = make_args(x0)
-    f_struct = jax.eval_shape(lambda: fn(x0, args0)[0])
-    state0 = solver.init(fn, x0, args0, {}, f_struct, None, tags)
+    f_struct = jax.eval_shape(lambda: fn(x0, args)[0])
+    state0 = solver.init(fn, x0, args, {}, f_struct, None, tags)
     # The solver state holds closures (linear operators) next to arrays: carry the arrays
     # through the scan and close over the rest, which no step changes.
     dyn0, static = eqx.partition(state0, eqx.is_array)
 
     def advance(x, dyn, cost):
         state = eqx.combine(dyn, static)
-        x2, state2, _ = solver.step(fn, x, make_args(x), {}, state, tags)
-        term, _ = solver.terminate(fn, x2, make_args(x2), {}, state2, tags)
+        x2, state2, _ = solver.step(fn, x, args, {}, state, tags)
+        term, _ = solver.terminate(fn, x2, args, {}, state2, tags)
         # ``state2.f_info`` holds the residuals at ``x2`` (the last accepted point).
         cost2 = 0.5 * jnp.sum(state2.f_info.residual ** 2)
         bad = ~(jnp.all(jnp.isfinite(x2)) & jnp.isfinite(cost2))
@@ -328,7 +307,7 @@ def _solve(model, field, pose0, prior, cover, settings: LMSettings, max_steps: i
     # the trace is the state after k updates (accepted or rejected), row 0 the start.
     carry0 = (x0, dyn0, jnp.array(jnp.inf, jnp.float32), jnp.array(False), jnp.array(-1))
     (x, _, _, done, it), (tx, tc) = jax.lax.scan(body, carry0, None, length=max_steps + 1)
-    tp = jax.vmap(lambda xi: _pose_of(xi, args0, free))(tx)
+    tp = jax.vmap(lambda xi: _pose_of(xi, args, free))(tx)
     tr = jax.vmap(lambda p: jnp.mean(field_inside(field, skin(model, p)).astype(jnp.float32)))(tp)
     return tp[-1], tp, tc, tr, jnp.clip(it, 0, max_steps), done
 
