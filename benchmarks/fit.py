@@ -57,13 +57,23 @@ def paper_experiment(model, cams, levels, iters=20):
     return out
 
 
-def random_study(model, cams, level, n, seed=0, forearm=False):
+#: Smaller searches than the default (objective 'full'): what a frame costs and loses.
+SEARCHES = {
+    "lm-norefine": LMSettings(refine=()),
+    "lm-4starts": LMSettings(starts=((0.0, 0.0), (0.5, 0.0), (0.0, 0.5), (0.5, 0.5)), start_steps=6,
+                             max_steps=15, refine=()),
+    "lm-1start": LMSettings(starts=((0.0, 0.0),), max_steps=20, refine=()),
+}
+
+
+def random_study(model, cams, level, n, seed=0, forearm=False, presets=None, title=""):
     P = random_poses(n, seed=seed, spread=0.5)
     print(f"\n== {n} random natural poses (spread 0.5), flat start at the known base, level {level}"
-          + (", the silhouettes hold a forearm" if forearm else "") + " ==")
+          + (", the silhouettes hold a forearm" if forearm else "") + title + " ==")
     rows = {}
-    for method in (("lm",) if forearm else ("paper", "lm")):
-        fs = FitSettings(method=method, level=level)
+    if presets is None:
+        presets = {m: FitSettings(method=m, level=level) for m in (("lm",) if forearm else ("paper", "lm"))}
+    for method, fs in presets.items():
         m0 = render_silhouettes(model, P[0], cams, forearm=forearm)
         t0 = time.perf_counter()
         fit_frame(m0, cams, base_pose(), fs, model=model)
@@ -83,12 +93,12 @@ def random_study(model, cams, level, n, seed=0, forearm=False):
                         "max_deg": float(E.max()), "tip_mm": float(np.mean(tips)),
                         "inside": float(np.mean(ins)), "iterations": float(np.median(its)),
                         "median_ms": med, "compile_s": compile_s}
-    hdr = f"{'method':7s} {'mean':>6s} {'p95':>6s} {'max':>6s} {'tip mm':>7s} {'inside':>7s} {'iters':>6s} " \
+    hdr = f"{'method':11s} {'mean':>6s} {'p95':>6s} {'max':>6s} {'tip mm':>7s} {'inside':>7s} {'iters':>6s} " \
           f"{'render':>7s} {'carve':>7s} {'field':>7s} {'fit':>8s} {'frame':>8s} {'compile':>8s}"
     print(hdr)
     for k, r in rows.items():
         t = r["median_ms"]
-        print(f"{k:7s} {r['mean_deg']:6.2f} {r['p95_deg']:6.2f} {r['max_deg']:6.1f} {r['tip_mm']:7.2f} "
+        print(f"{k:11s} {r['mean_deg']:6.2f} {r['p95_deg']:6.2f} {r['max_deg']:6.1f} {r['tip_mm']:7.2f} "
               f"{r['inside']:7.3f} {r['iterations']:6.0f} {t['silhouettes']:7.1f} {t['carve']:7.1f} "
               f"{t['field']:7.1f} {t['fit']:8.1f} {t['carve'] + t['field'] + t['fit']:8.1f} {r['compile_s']:7.1f}s")
     print("(errors in degrees over the 25 finger DOFs; times: median ms per frame; frame = carve + field + fit)")
@@ -116,7 +126,7 @@ def scipy_peer(model, cams, level, n, seed=0):
         p0 = jnp.asarray(base_pose())
         args = _Args(model, field, p0, p0, cov, w,
                      jnp.float32(s.cover_cap_mm))
-        kw = dict(free=free, objective="full", forearm=s.forearm)
+        kw = dict(free=free, objective="full", forearm=s.forearm, out_rows=s.out_rows)
         res_fn = jax.jit(lambda x: residuals(x, args, **kw))
         jac_fn = jax.jit(jax.jacfwd(lambda x: residuals(x, args, **kw)))
         ox = jax.jit(lambda p: _solve(model, field, p, p, cov, s, s.max_steps)[0])
@@ -150,6 +160,8 @@ def main():
     ap.add_argument("--levels", default="7,8")
     ap.add_argument("--peer-n", type=int, default=5)
     ap.add_argument("--forearm-n", type=int, default=10, help="random poses whose silhouettes hold a forearm")
+    ap.add_argument("--search-n", type=int, default=12,
+                    help="random poses for the smaller-search rows (0: skip them)")
     ap.add_argument("--out", default=None, help="write the figures as JSON here")
     a = ap.parse_args()
     levels = [int(x) for x in a.levels.split(",")]
@@ -159,6 +171,11 @@ def main():
     out["random"] = {L: random_study(model, cams, L, a.n) for L in levels[:1]}
     if a.forearm_n:
         out["random_forearm"] = random_study(model, cams, levels[0], a.forearm_n, forearm=True)
+    if a.search_n:
+        out["searches"] = random_study(
+            model, cams, levels[0], a.search_n, title=", smaller searches than the default",
+            presets={"lm": FitSettings(level=levels[0]),
+                     **{k: FitSettings(level=levels[0], lm=v) for k, v in SEARCHES.items()}})
     out["scipy_peer"] = scipy_peer(model, cams, levels[0], a.peer_n)
     if a.out:
         from jaxhand.io import write_json_atomic

@@ -234,9 +234,10 @@ def build_field(vm: VoxelModel, *, level: int | None = None, crop: int | None = 
     """The distance field of a voxel model (see the module docstring).
 
     ``level``: the field's resolution level (cell = ``vm.size / 2**level``; default
-    ``min(vm.level, 7)``, i.e. 4 mm cells for the 512 mm root: a level 8 model is reduced
-    to 4 mm cells, a cell being occupied when any of its voxels is); ``crop``: cells a side
-    (default :func:`default_crop`, 96 at 4 mm = 384 mm); ``max_dist`` / ``max_inside``:
+    ``min(vm.level, 8)``, i.e. the model's own voxels down to 2 mm for the 512 mm root: a
+    level 9 model is reduced to 2 mm cells, a cell being occupied when any of its voxels
+    is); ``crop``: cells a side (default :func:`default_crop`, 96 at 4 mm, 192 at 2 mm =
+    384 mm); ``max_dist`` / ``max_inside``:
     clamps (mm) outside / inside. ``cell_mm`` is an alternative to ``level``.
     ``center``: world point (mm) the crop is centred on (default: the centre of the
     model's bounding box). Give the hand's expected centre when the model holds more than
@@ -255,7 +256,7 @@ def build_field(vm: VoxelModel, *, level: int | None = None, crop: int | None = 
         if level is not None:
             raise CarveError("build_field: pass level or cell_mm, not both")
         level = int(round(math.log2(vm.size / float(cell_mm))))
-    F = min(vm.level, 7) if level is None else int(level)
+    F = min(vm.level, 8) if level is None else int(level)
     if not 1 <= F <= vm.level:
         raise CarveError(f"build_field: level must be in 1..{vm.level} (the model's level), got {level}")
     if not (max_dist > 0 and max_inside > 0):

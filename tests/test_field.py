@@ -186,9 +186,13 @@ def test_batched_and_level8_and_truncated():
         np.testing.assert_allclose(np.asarray(fb.sdf[b]), np.asarray(one.sdf))
     with pytest.raises(CarveError, match="several frames"):
         Fd.field_distance(fb, np.zeros((1, 3)))
-    # a level 8 model gives a 4 mm field whose cells are occupied when any voxel is
+    # a level 8 model gives a 2 mm field by default; reduced to 4 mm, a cell is occupied
+    # when any of its voxels is
     vm8 = C.carve(m1, cams, level=8)
     f8 = Fd.build_field(vm8)
+    assert f8.cell == pytest.approx(2.0) and f8.crop == 192
+    np.testing.assert_array_equal(np.asarray(f8.occ).sum(), vm8.occupancy().sum())
+    f8 = Fd.build_field(vm8, level=7)
     assert f8.cell == pytest.approx(4.0)
     occ8 = vm8.occupancy().reshape(128, 2, 128, 2, 128, 2).any((1, 3, 5))
     ijk = np.argwhere(occ8) - _crop_offset(vm8, f8)

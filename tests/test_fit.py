@@ -217,8 +217,10 @@ def test_cli_capture_and_errors(tmp_path, capsys):
 
 def test_explicit_jacobian_equals_autodiff(hand, field7, scene, cams4):
     """The LM's explicit Jacobian (one kinematics pass, analytic skinning Jacobian, the
-    forearm stub rigid with the wrist) equals forward-mode autodiff of the residuals."""
-    from jaxhand.fit.common import free_dofs
+    forearm stub rigid with the wrist, the outside group whole or truncated to its largest
+    rows) equals forward-mode autodiff of the residuals."""
+    from jaxhand.fit.common import free_dofs, outside_distance
+    from jaxhand.hand import skin
     from jaxhand.fit.lm import _Args, residuals, residuals_and_jacobian
     _, F = field7
     cov = make_coverage(scene[1], cams4)
@@ -227,15 +229,17 @@ def test_explicit_jacobian_equals_autodiff(hand, field7, scene, cams4):
     p = p.at[0:3].add(jnp.array([4.0, -3.0, 2.0])).at[3:6].add(jnp.array([0.05, -0.1, 0.08]))
     w = jnp.array([1.0, 3.0, 0.3, 0.05, 0.3], jnp.float32)
     args = _Args(hand, F, p, jnp.asarray(base_pose()), cov, w, jnp.float32(12.0))
-    for free in (free_dofs(True), free_dofs(False)):
+    n_out = int(jnp.sum(outside_distance(F, skin(hand, p)) > 0))
+    assert n_out > 256  # so the truncated outside group (out_rows=256) drops rows
+    for free, forearm, out_rows in ((free_dofs(True), False, 0), (free_dofs(True), True, 256),
+                                    (free_dofs(False), False, 256), (free_dofs(False), True, 0)):
         x = p[jnp.asarray(free)]
-        for forearm in (False, True):
-            kw = dict(free=free, objective="full", forearm=forearm)
-            J_ad = np.asarray(jax.jacfwd(lambda y: residuals(y, args, **kw))(x))
-            r, J = residuals_and_jacobian(x, args, **kw)
-            np.testing.assert_allclose(np.asarray(r), np.asarray(residuals(x, args, **kw)), atol=1e-3)
-            assert np.abs(J_ad).max() > 10.0 and np.count_nonzero(J_ad) > 1000
-            np.testing.assert_allclose(np.asarray(J), J_ad, atol=2e-3 * np.abs(J_ad).max())
+        kw = dict(free=free, objective="full", forearm=forearm, out_rows=out_rows)
+        J_ad = np.asarray(jax.jacfwd(lambda y: residuals(y, args, **kw))(x))
+        r, J = residuals_and_jacobian(x, args, **kw)
+        np.testing.assert_allclose(np.asarray(r), np.asarray(residuals(x, args, **kw)), atol=1e-3)
+        assert np.abs(J_ad).max() > 10.0 and np.count_nonzero(J_ad) > 1000
+        np.testing.assert_allclose(np.asarray(J), J_ad, atol=2e-3 * np.abs(J_ad).max())
 
 
 def test_forearm_in_the_silhouettes(hand, cams4, scene):

@@ -77,14 +77,29 @@ def test_vmap_paper_equals_per_frame_and_compiles_once(hand, frames):
 
 
 def test_vmap_lm_full_equals_per_frame(hand, frames):
+    """The batched program rounds differently (XLA fuses it otherwise). The traces agree
+    to ~1e-6 rad through the first hypothesis round; after it, an accept/reject decision
+    of LM (or a contour sample's nearest vertex) that falls the other way on a near-tie
+    sends the two runs along different paths of a flat valley: measured 0.2-0.5 deg on
+    the paper's pose and up to 3 deg on one DOF of `point` from a perturbed start, with
+    final costs within 0.4 %. So: the first round exactly, the final cost closely, and
+    the whole pose's error against the truth alike."""
     _, fields, covs, starts = frames
     ref = _per_frame(hand, frames, FitSettings(method="lm", level=LEVEL))
-    out = fit_batch(hand, fields, starts, covs, FitSettings(method="lm", level=LEVEL), mode="vmap", devices=1)
+    s = FitSettings(method="lm", level=LEVEL)
+    out = fit_batch(hand, fields, starts, covs, s, mode="vmap", devices=1)
     assert out.method == "lm" and out.batch_size == 2
-    # The batched program rounds differently (XLA fuses it otherwise); the traces agree to
-    # ~1e-5 rad until LM's last near-converged steps, whose accept/reject and damping
-    # updates amplify that to ~1e-3 rad (0.08 deg) along flat directions of the cost.
-    _check_same(out, ref, atol=np.radians(0.2), inside_atol=2.0 / hand.verts.shape[0])
+    k = s.lm.start_steps + 1  # the first round's kept rows
+    for i, (b, r, name) in enumerate(zip(out.results(), ref, POSES)):
+        assert b.ok and r.ok and np.asarray(b.trace_pose).shape == np.asarray(r.trace_pose).shape
+        np.testing.assert_allclose(np.asarray(b.trace_pose)[:k], np.asarray(r.trace_pose)[:k], atol=1e-4,
+                                   rtol=0, err_msg=str(i))
+        np.testing.assert_allclose(float(b.trace_cost[-1]), float(r.trace_cost[-1]), rtol=1e-2)
+        truth = named_pose(name)
+        e_b = np.degrees(np.abs(np.asarray(b.pose) - truth))[6:].mean()
+        e_r = np.degrees(np.abs(np.asarray(r.pose) - truth))[6:].mean()
+        assert abs(e_b - e_r) < 0.3, (i, e_b, e_r)
+    assert not np.allclose(np.asarray(out.pose[0]), np.asarray(out.pose[1]))
 
 
 def test_loop_on_a_stacked_field_equals_per_frame(hand, frames):

@@ -28,6 +28,9 @@ def _parse(argv):
     ap.add_argument("--objective", choices=("paper", "full"), default=None,
                     help="lm residuals: 'paper' (outside penalty only) or 'full' (default)")
     ap.add_argument("--level", type=int, default=None, help="octree level (default 7: 4 mm voxels)")
+    ap.add_argument("--field-level", type=int, default=None,
+                    help="distance field level (default: the octree level, at most 8 = 2 mm cells; "
+                    "7 builds a level 8 model's field ~10x faster at 4 mm)")
     ap.add_argument("--config", default=None, help="a TOML config (configs/default.toml is the default)")
     ap.add_argument("--capture", default=None, help="capture folder (masks or blue-board colour images); "
                     "omitted: the built-in default scene")
@@ -88,6 +91,8 @@ def _run(args) -> int:
         fs = dataclasses.replace(fs, method=args.method)
     if args.level:
         fs = dataclasses.replace(fs, level=args.level)
+    if args.field_level:
+        fs = dataclasses.replace(fs, field_level=args.field_level)
     if args.objective:
         fs = dataclasses.replace(fs, lm=dataclasses.replace(fs.lm, objective=args.objective))
     if args.iterations:

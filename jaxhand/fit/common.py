@@ -86,6 +86,10 @@ class LMSettings:
     ``forearm``: the coverage term may explain contour samples by a forearm stub rigid
     with the wrist (:mod:`jaxhand.hand.forearm`), so a forearm in the silhouettes does not
     pull the palm or the thumb (harmless without one: no samples lie there).
+    ``out_rows`` (objective ``full``): the outside group keeps the vertices with the
+    largest outside distances only (0 = all ~2000): the Jacobian then needs the skinning
+    Jacobian of those and of the assigned contour candidates only (2x faster steps, the
+    same accuracy at 256; see docs/fitting.md).
     """
 
     objective: str = "full"
@@ -105,6 +109,7 @@ class LMSettings:
     refine: tuple = ((0.15, 0.0), (-0.15, 0.0), (0.0, 0.15), (0.0, -0.15))
     refine_steps: int = 8
     refine_polish: int = 15
+    out_rows: int = 256
 
     def __post_init__(self):
         if self.objective not in ("paper", "full"):
@@ -119,6 +124,8 @@ class LMSettings:
                                    f"(proximal, distal), got {c!r}")
         if not self.starts:
             raise FitError("LMSettings.starts must hold at least one start")
+        if not (isinstance(self.out_rows, int) and self.out_rows >= 0):
+            raise FitError(f"LMSettings.out_rows must be an int >= 0 (0 = every vertex), got {self.out_rows!r}")
 
 
 class FitResult(eqx.Module):

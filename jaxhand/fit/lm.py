@@ -38,7 +38,7 @@ from .common import FitResult, LMSettings, check_pose, free_dofs, outside_distan
 __all__ = ["fit_lm", "residuals", "Coverage", "make_coverage", "contour_samples", "N_CONTOUR"]
 
 #: Silhouette contour samples per view in the coverage term (static).
-N_CONTOUR = 96
+N_CONTOUR = 224
 _DEG = 180.0 / math.pi
 _PIP = tuple(DOF_INDEX[f"{f}_pip_flex"] for f in FINGERS)
 _DIP = tuple(DOF_INDEX[f"{f}_dip_flex"] for f in FINGERS)
@@ -121,14 +121,23 @@ def candidate_parts(model: HandModel, forearm: bool) -> np.ndarray:
 
 
 def assign_contours(cov: Coverage, cand):
-    """Nearest projected candidate (N, N_CONTOUR) int32 of every contour sample."""
+    """Nearest projected candidate (N, N_CONTOUR) int32 of every contour sample.
+
+    One integer min-reduction: the key packs the squared distance (quantised to ¼ px²,
+    clamped far beyond the coverage cap) above the candidate's index, so the minimum key
+    holds the nearest candidate (the first of those within ¼ px² of the nearest). XLA's
+    CPU argmin (a variadic reduction) is ~5x slower; the layout (N, C, K) reduces over
+    the middle axis, vectorised along the samples."""
     uv = _project_views(cov, cand)  # (N, C, 2)
     p = cov.points
-    d2 = (p[:, :, None, 0] - uv[:, None, :, 0]) ** 2 + (p[:, :, None, 1] - uv[:, None, :, 1]) ** 2
-    # The first index of the minimum, as a min over a masked index range: XLA's CPU
-    # argmin (a variadic reduction) is 2-3x slower than two plain reductions.
-    n = d2.shape[-1]
-    return jnp.min(jnp.where(d2 <= jnp.min(d2, -1, keepdims=True), jnp.arange(n, dtype=jnp.int32), n), -1)
+    d2 = (p[:, None, :, 0] - uv[:, :, None, 0]) ** 2 + (p[:, None, :, 1] - uv[:, :, None, 1]) ** 2
+    n = d2.shape[1]
+    bits = max(1, (n - 1).bit_length())
+    if bits > 16:
+        raise FitError(f"assign_contours: {n} candidates is too many for the packed key")
+    far = (2.0 ** (31 - bits) - 1.0) / 4.0  # px²: 512 px for the default 1250 candidates
+    key = (jnp.minimum(d2, far) * 4.0).astype(jnp.int32) * (2 ** bits) + jnp.arange(n, dtype=jnp.int32)[None, :, None]
+    return jnp.min(key, 1) & (2 ** bits - 1)
 
 
 def _coverage_residuals(cov: Coverage, cand, assign, cap):
@@ -161,12 +170,13 @@ def _pose_of(x, args: _Args, free):
     return args.base.at[jnp.asarray(free)].set(x)
 
 
-def residuals(x, args: _Args, *, free, objective, forearm=False):
+def residuals(x, args: _Args, *, free, objective, forearm=False, out_rows=0):
     """The residual vector for the free DOFs ``x``; concatenated groups (see module). The
     values of :func:`residuals_and_jacobian` (its Jacobian is dead code here and is
     removed under ``jit``); ``jax.jacfwd`` of this is the reference the explicit Jacobian
     is tested against."""
-    return residuals_and_jacobian(x, args, free=free, objective=objective, forearm=forearm)[0]
+    return residuals_and_jacobian(x, args, free=free, objective=objective, forearm=forearm,
+                                  out_rows=out_rows)[0]
 
 
 def _project_jac(cov: Coverage, pts):
@@ -182,12 +192,17 @@ def _project_jac(cov: Coverage, pts):
     return jax.vmap(one)(cov.K, cov.dist, cov.R, cov.t, pts)
 
 
-def residuals_and_jacobian(x, args: _Args, *, free, objective, forearm=False):
+def residuals_and_jacobian(x, args: _Args, *, free, objective, forearm=False, out_rows=0):
     """:func:`residuals` and its Jacobian (R, len(free)), built explicitly from one forward
-    kinematics pass and the analytic skinning Jacobian (``skin_pose_jacobian``): the
-    linear part optimistix materialises is then one small matrix product instead of a
-    forward-mode pass through the skinning, the field and the projection per DOF. Equal
-    to ``jax.jacfwd(residuals)`` (tested)."""
+    kinematics pass and the analytic skinning Jacobian (``skin_pose_jacobian``) of only
+    the vertices that have rows: the linear part optimistix materialises is then one small
+    matrix product instead of a forward-mode pass through the skinning, the field and the
+    projection per DOF. Equal to ``jax.jacfwd(residuals)`` (tested).
+
+    ``out_rows`` (objective ``full``; 0 = every vertex): the outside group holds the
+    ``out_rows`` largest outside distances only (``jax.lax.top_k``; the sum of the largest
+    squares is continuous in the pose, and equals the full penalty while at most that many
+    vertices are outside)."""
     from ..field import _trilinear
     from ..hand.model import _blend, forward_kinematics, skin_pose_jacobian
 
@@ -196,41 +211,53 @@ def residuals_and_jacobian(x, args: _Args, *, free, objective, forearm=False):
     pose = _pose_of(x, args, free)
     kin = forward_kinematics(model, pose)
     v = _blend(model, kin)
-    Js = skin_pose_jacobian(model, pose, kin, v)[fr]  # (F, V, 3)
     val, g = _trilinear(args.field, v)
+    nv = v.shape[0]
+    full = objective == "full"
+    if full and 0 < out_rows < nv:
+        _, oid = jax.lax.top_k(val, out_rows)
+        val, g, vo = val[oid], g[oid], v[oid]
+    else:
+        oid, vo = jnp.arange(nv), v
+    ids, pos = [oid], [vo]
+    if full:
+        cand = coverage_candidates(model, pose, v, forearm)
+        assign = assign_contours(args.cover, jax.lax.stop_gradient(cand))  # (N, K)
+        a = assign.reshape(-1)
+        n_vc = -(-nv // _ASSIGN_STRIDE)  # vertex candidates; the forearm stub's points follow
+        pc = cand[a]  # (N*K, 3)
+        ids.append(jnp.minimum(a, n_vc - 1) * _ASSIGN_STRIDE)
+        pos.append(pc)
+    # One skinning Jacobian for every row that needs one (outside vertices, assigned
+    # contour candidates); the wrist columns use the row's own position, so a forearm
+    # stub point (rigid with the wrist) gets its wrist columns right and its finger
+    # columns are zeroed below.
+    Js = skin_pose_jacobian(model, pose, kin, jnp.concatenate(pos), rows=jnp.concatenate(ids))[fr]
+    no = vo.shape[0]
     out = val > 0.0
     r = [args.w[0] * jnp.maximum(val, 0.0)]
-    J = [args.w[0] * jnp.where(out[:, None], jnp.einsum("vc,fvc->vf", g, Js), 0.0)]
-    if objective == "full":
+    J = [args.w[0] * jnp.where(out[:, None], jnp.einsum("vc,fvc->vf", g, Js[:, :no]), 0.0)]
+    if full:
         E = jnp.eye(31, dtype=x.dtype)[6:][:, fr]  # d pose[6:] / d x
         lo, hi = model.lower[6:], model.upper[6:]
         th = pose[6:]
         r.append(args.w[1] * _DEG * (jax.nn.relu(th - hi) + jax.nn.relu(lo - th)))
         slope = (th > hi).astype(x.dtype) - (th < lo).astype(x.dtype)
         J.append(args.w[1] * _DEG * slope[:, None] * E)
-        cand = coverage_candidates(model, pose, v, forearm)
-        Jcand = Js[:, ::_ASSIGN_STRIDE]
+        Jc = Js[:, no:]
         if forearm:  # the stub moves with the wrist only
-            stub = cand[Jcand.shape[1]:]
-            Jst = jnp.zeros((len(free), stub.shape[0], 3), x.dtype)
-            if free[0] == 0:
-                from ..hand.model import _left_jacobian
-
-                w = _left_jacobian(pose[3:6]).T
-                Jst = Jst.at[0:3].set(jnp.broadcast_to(jnp.eye(3, dtype=x.dtype)[:, None, :], (3,) + stub.shape))
-                Jst = Jst.at[3:6].set(jnp.cross(w[:, None, :], (stub - pose[0:3])[None]))
-            Jcand = jnp.concatenate([Jcand, Jst], 1)
-        assign = assign_contours(args.cover, jax.lax.stop_gradient(cand))  # (N, K)
-        uv, Juv = _project_jac(args.cover, cand[assign])
+            angle = jnp.asarray(np.asarray(free) >= 6)
+            Jc = jnp.where(angle[:, None, None] & (a >= n_vc)[None, :, None], 0.0, Jc)
+        nvw, k = assign.shape
+        uv, Juv = _project_jac(args.cover, pc.reshape(nvw, k, 3))
         e = uv - args.cover.points
         nrm = jnp.sqrt(jnp.sum(e * e, -1) + 1e-6)
         sc = args.cover.mm_per_px[:, None]
         rc = args.cap * jnp.tanh(nrm * sc / args.cap)
         drc = (1.0 - jnp.tanh(nrm * sc / args.cap) ** 2) * sc / nrm  # d rc / d e = drc * e
-        dv = jnp.einsum("nk,nkc,nkcd->nkd", drc, e, Juv)  # (N, K, 3)
-        Jc = jnp.einsum("nkd,fnkd->nkf", dv, Jcand[:, assign])
+        dv = jnp.einsum("nk,nkc,nkcd->nkd", drc, e, Juv).reshape(-1, 3)  # (N*K, 3)
         r.append(args.w[2] * rc.reshape(-1))
-        J.append(args.w[2] * Jc.reshape(-1, Jc.shape[-1]))
+        J.append(args.w[2] * jnp.einsum("sd,fsd->sf", dv, Jc))
         rng_deg = _DEG * (model.upper[6:] - model.lower[6:])
         sp = args.w[3] * _DEG * (90.0 / rng_deg)
         r.append(sp * (th - args.prior[6:]))
@@ -243,31 +270,34 @@ def residuals_and_jacobian(x, args: _Args, *, free, objective, forearm=False):
     return jnp.concatenate(r), jnp.concatenate(J, 0)
 
 
-def _explicit_fn(free, objective, forearm):
+def _explicit_fn(free, objective, forearm, out_rows=0):
     """``residuals`` as a ``custom_jvp`` whose tangent is the explicit Jacobian times the
     tangent (what LM's linearisation then stores)."""
 
     @jax.custom_jvp
     def f(x, args):
-        return residuals_and_jacobian(x, args, free=free, objective=objective, forearm=forearm)[0]
+        return residuals_and_jacobian(x, args, free=free, objective=objective, forearm=forearm,
+                                      out_rows=out_rows)[0]
 
     @f.defjvp
     def f_jvp(primals, tangents):
         x, args = primals
         dx, _ = tangents
-        r, J = residuals_and_jacobian(x, args, free=free, objective=objective, forearm=forearm)
+        r, J = residuals_and_jacobian(x, args, free=free, objective=objective, forearm=forearm,
+                                      out_rows=out_rows)
         return r, J @ dx
 
     return f
 
 
 def _solve(model, field, pose0, prior, cover, settings: LMSettings, max_steps: int):
-    """LM from ``pose0`` for at most ``max_steps`` steps. Returns (pose, trace pose/cost/inside (max_steps + 1 rows), iterations, done)."""
+    """LM from ``pose0`` for at most ``max_steps`` steps. Returns (pose, trace pose/cost
+    (max_steps + 1 rows), iterations, done)."""
     free = free_dofs(settings.freeze_wrist)
     w = jnp.array([settings.w_out, settings.w_limit, settings.w_cover, settings.w_prior,
                    settings.w_couple], jnp.float32)
     cap = jnp.asarray(settings.cover_cap_mm, jnp.float32)
-    res = _explicit_fn(free, settings.objective, settings.forearm)
+    res = _explicit_fn(free, settings.objective, settings.forearm, settings.out_rows)
 
     def fn(x, a):
         return res(x, a), None
@@ -308,8 +338,12 @@ def _solve(model, field, pose0, prior, cover, settings: LMSettings, max_steps: i
     carry0 = (x0, dyn0, jnp.array(jnp.inf, jnp.float32), jnp.array(False), jnp.array(-1))
     (x, _, _, done, it), (tx, tc) = jax.lax.scan(body, carry0, None, length=max_steps + 1)
     tp = jax.vmap(lambda xi: _pose_of(xi, args, free))(tx)
-    tr = jax.vmap(lambda p: jnp.mean(field_inside(field, skin(model, p)).astype(jnp.float32)))(tp)
-    return tp[-1], tp, tc, tr, jnp.clip(it, 0, max_steps), done
+    return tp[-1], tp, tc, jnp.clip(it, 0, max_steps), done
+
+
+def _inside_rates(model, field, tp):
+    """Inside rate (T,) of every trace pose (T, 31): computed once for the kept trace."""
+    return jax.vmap(lambda p: jnp.mean(field_inside(field, skin(model, p)).astype(jnp.float32)))(tp)
 
 
 def _digit_costs(model, field, hp, cover, settings):
@@ -368,7 +402,7 @@ def _hypotheses_round(model, field, center, prior, cover, settings, curls, hstep
     explains that digit's data best; the combination polished for ``polish_steps``.
     Returns the pose and the traces (the best hypothesis's rows, then the polish's)."""
     starts = jnp.stack([_curl_start(model, center, c) for c in curls])
-    hp, htp, htc, htr, hit, _ = jax.vmap(
+    hp, htp, htc, hit, _ = jax.vmap(
         lambda s0: _solve(model, field, s0, prior, cover, settings, hsteps))(starts)
     costs = _digit_costs(model, field, hp, cover, settings)  # (K, 5)
     best_total = jnp.argmin(htc[:, -1])
@@ -377,9 +411,9 @@ def _hypotheses_round(model, field, center, prior, cover, settings, curls, hstep
     for k, dofs in enumerate(_DIGIT_DOFS):
         idx = jnp.asarray(dofs)
         combined = combined.at[idx].set(hp[pick[k]][idx])
-    pose, tp2, tc2, tr2, it2, done = _solve(model, field, combined, prior, cover, settings, polish_steps)
+    pose, tp2, tc2, it2, done = _solve(model, field, combined, prior, cover, settings, polish_steps)
     return (pose, jnp.concatenate([htp[best_total], tp2]), jnp.concatenate([htc[best_total], tc2]),
-            jnp.concatenate([htr[best_total], tr2]), hit[best_total] + it2, done)
+            hit[best_total] + it2, done)
 
 
 @functools.partial(jax.jit, static_argnames=("settings",))
@@ -387,20 +421,21 @@ def _lm_core(model, field, pose0, cover, settings: LMSettings):
     curls = tuple(settings.starts) if settings.objective == "full" else (0.0,)
     if len(curls) == 1:
         start = _curl_start(model, pose0, curls[0])
-        pose, tp, tc, tr, it, done = _solve(model, field, start, pose0, cover, settings, settings.max_steps)
+        pose, tp, tc, it, done = _solve(model, field, start, pose0, cover, settings, settings.max_steps)
     else:
         # Hypotheses: every digit curled by each fraction, solved in one batch; then per
         # digit the hypothesis that explains that digit's data best, and a polish.
-        pose, tp, tc, tr, it, done = _hypotheses_round(model, field, pose0, pose0, cover, settings, curls,
-                                                       settings.start_steps, settings.max_steps)
+        pose, tp, tc, it, done = _hypotheses_round(model, field, pose0, pose0, cover, settings, curls,
+                                                   settings.start_steps, settings.max_steps)
     if settings.objective == "full" and settings.refine:
         # A second round around the result: digits that settled in a wrong valley (bent at
         # the wrong joint, curled too far) get nearby alternatives.
-        pose, tp2, tc2, tr2, it2, done = _hypotheses_round(
+        pose, tp2, tc2, it2, done = _hypotheses_round(
             model, field, pose, pose0, cover, settings, ((0.0, 0.0),) + tuple(settings.refine),
             settings.refine_steps, settings.refine_polish)
-        tp, tc, tr = jnp.concatenate([tp, tp2]), jnp.concatenate([tc, tc2]), jnp.concatenate([tr, tr2])
+        tp, tc = jnp.concatenate([tp, tp2]), jnp.concatenate([tc, tc2])
         it = it + it2
+    tr = _inside_rates(model, field, tp)
     ok = jnp.all(jnp.isfinite(pose)) & jnp.all(jnp.isfinite(tc))
     return pose, tp, tc, tr, it, done, ok
 

@@ -63,10 +63,13 @@ def forearm_mesh(scale: float = 1.0, length: float = 260.0, *, n_ring: int = 24,
 
 
 def forearm_points(scale: float = 1.0, length: float = 260.0) -> np.ndarray:
-    """The stub's vertices (hand frame, mm) that the fitter uses as coverage candidates
-    (a coarser tube than the rendered one: 12 per ring, every 20 mm)."""
-    n_len = max(2, int(round(length / 20.0)) + 1)
-    return forearm_mesh(scale, length, n_ring=12, n_len=n_len)[0][:-2]
+    """The stub's vertices (hand frame, mm) that the fitter uses as coverage candidates:
+    16 per ring, every 10 mm, so that a contour sample on the forearm's outline lies near
+    one (with 12 every 20 mm, forearm samples near the palm went to palm vertices: the
+    paper's pose with a forearm fitted the index MP 3.5 deg off, 2.7 with this stub, 0.9
+    without a forearm; level 8, 224 samples per view)."""
+    n_len = max(2, int(round(length / 10.0)) + 1)
+    return forearm_mesh(scale, length, n_ring=16, n_len=n_len)[0][:-2]
 
 
 def posed_forearm(model, pose, pts):

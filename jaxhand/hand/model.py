@@ -288,16 +288,21 @@ def _left_jacobian(r):
     return jnp.eye(3, dtype=r.dtype) + a * K + b * (K @ K)
 
 
-def skin_pose_jacobian(model: HandModel, pose, kin: Kinematics | None = None, verts=None):
+def skin_pose_jacobian(model: HandModel, pose, kin: Kinematics | None = None, verts=None, rows=None):
     """``∂ skin / ∂ pose`` as (31, V, 3): column ``d`` is the velocity of every vertex per
     unit of DOF ``d``. Angle DOFs: ``a_d × (Q_vd - ω_vd o_d)`` with ``ω_vd`` the vertex's
     weight on bones downstream of ``d`` and ``Q_vd`` its position carried by those bones;
-    wrist translation: unit vectors; wrist rotation vector: ``(J_l(r) e_k) × (v - t)``."""
+    wrist translation: unit vectors; wrist rotation vector: ``(J_l(r) e_k) × (v - t)``.
+
+    ``rows``: vertex indices (R,) to build only those rows, (31, R, 3); ``verts`` are then
+    their posed positions (R, 3)."""
     pose = jnp.asarray(pose)
     kin = forward_kinematics(model, pose) if kin is None else kin
-    v = _blend(model, kin) if verts is None else verts
-    W = model.weights
-    P = jnp.einsum("bij,vj->bvi", kin.skin_rot, model.verts) + kin.skin_t[:, None]
+    W, X = (model.weights, model.verts) if rows is None else (model.weights[rows], model.verts[rows])
+    if verts is None:
+        verts = _blend(model, kin) if rows is None else _blend(model, kin)[rows]
+    v = verts
+    P = jnp.einsum("bij,vj->bvi", kin.skin_rot, X) + kin.skin_t[:, None]
     WP = W.T[:, :, None] * P  # (B, V, 3)
     Q = jnp.einsum("db,bvi->dvi", model.downstream, WP)  # (31, V, 3)
     om = model.downstream @ W.T  # (31, V)
