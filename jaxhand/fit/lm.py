@@ -135,7 +135,7 @@ def assign_contours(cov: Coverage, cand):
     bits = max(1, (n - 1).bit_length())
     if bits > 16:
         raise FitError(f"assign_contours: {n} candidates is too many for the packed key")
-    far = (2.0 ** (31 - bits) - 1.0) / 4.0  # px²: 512 px for the default 1250 candidates
+    far = (2.0 ** (31 - bits) - 1.0) / 4.0  # px²: 512 px for the default ~1500 candidates
     key = (jnp.minimum(d2, far) * 4.0).astype(jnp.int32) * (2 ** bits) + jnp.arange(n, dtype=jnp.int32)[None, :, None]
     return jnp.min(key, 1) & (2 ** bits - 1)
 
