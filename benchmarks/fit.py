@@ -105,7 +105,7 @@ def random_study(model, cams, level, n, seed=0, forearm=False, presets=None, tit
     return rows
 
 
-def scipy_peer(model, cams, level, n, seed=0):
+def scipy_peer(model, cams, level, n, seed=0, steps=30):
     """optimistix LM vs scipy.optimize.least_squares on the same residuals and Jacobian
     (objective 'full' with one start, the same static assignment rule), same starts."""
     from scipy.optimize import least_squares
@@ -113,10 +113,11 @@ def scipy_peer(model, cams, level, n, seed=0):
     from jaxhand.fit.lm import _solve
 
     P = random_poses(n, seed=seed + 1, spread=0.5)
-    s = LMSettings(starts=(0.0,), max_steps=30)
+    s = LMSettings(starts=(0.0,), max_steps=steps)
     free = free_dofs(True)
     w = jnp.array([s.w_out, s.w_limit, s.w_cover, s.w_prior, s.w_couple], jnp.float32)
-    print(f"\n== lm (optimistix, jitted scan) vs scipy.optimize.least_squares ('lm'), same residuals, level {level} ==")
+    print(f"\n== lm (optimistix, jitted scan, one start, {steps} steps) vs scipy.optimize.least_squares ('lm'), "
+          f"same residuals, level {level} ==")
     rows = []
     for k, truth in enumerate(P):
         masks = render_silhouettes(model, truth, cams)
@@ -159,6 +160,7 @@ def main():
     ap.add_argument("--n", type=int, default=50, help="random poses")
     ap.add_argument("--levels", default="7,8")
     ap.add_argument("--peer-n", type=int, default=5)
+    ap.add_argument("--peer-steps", type=int, default=30, help="optimistix's step cap in the scipy comparison")
     ap.add_argument("--forearm-n", type=int, default=10, help="random poses whose silhouettes hold a forearm")
     ap.add_argument("--search-n", type=int, default=12,
                     help="random poses for the smaller-search rows (0: skip them)")
@@ -176,7 +178,7 @@ def main():
             model, cams, levels[0], a.search_n, title=", smaller searches than the default",
             presets={"lm": FitSettings(level=levels[0]),
                      **{k: FitSettings(level=levels[0], lm=v) for k, v in SEARCHES.items()}})
-    out["scipy_peer"] = scipy_peer(model, cams, levels[0], a.peer_n)
+    out["scipy_peer"] = scipy_peer(model, cams, levels[0], a.peer_n, steps=a.peer_steps)
     if a.out:
         from jaxhand.io import write_json_atomic
         write_json_atomic(a.out, json.loads(json.dumps(out, default=float)))

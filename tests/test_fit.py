@@ -293,3 +293,9 @@ def test_config_nested_arrays_and_unknown_keys(tmp_path):
     p.write_text('[lm]\nstarts = [[0.0, 0.0, 1.0]]\n')
     with pytest.raises(JaxhandError, match="pair"):
         load_config(p)
+    # the shipped configs load (configs/fast.toml: the benchmark's "lm-4starts" search)
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1] / "configs"
+    fast = load_config(root / "fast.toml").fit.lm
+    assert fast == LMSettings(starts=((0.0, 0.0), (0.5, 0.0), (0.0, 0.5), (0.5, 0.5)), start_steps=6,
+                              max_steps=15, refine=())
