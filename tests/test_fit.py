@@ -117,8 +117,7 @@ def test_paper_method_on_paper_mp10_level8(hand, cams4, scene):
 
 def test_lm_random_poses_level8(hand, cams4):
     """Natural poses from a flat start at the known base: the issue's targets for the mean
-    (3 deg) and the fingertips (5 mm); the 95th percentile is guarded at 10 deg (target 8;
-    measured 9.0 on these three poses, 8.7 on benchmarks/fit.py's twelve)."""
+    (3 deg), the 95th percentile (8 deg) and the fingertips (5 mm)."""
     P = random_poses(3, seed=7, spread=0.5)
     errs, tips = [], []
     for truth in P:
@@ -129,9 +128,10 @@ def test_lm_random_poses_level8(hand, cams4):
         tips.append(float(e["tip_mm"]))
     errs = np.concatenate(errs)
     print(f"mean {errs.mean():.2f} p95 {np.percentile(errs, 95):.2f} tips {np.mean(tips):.2f}")
-    # measured here: mean 2.91, p95 9.02 deg, tips 1.31 mm (seed 7)
+    # measured here: mean 1.72, p95 5.86 deg, tips 0.83 mm (seed 7; 2.91 / 9.02 / 1.31 with
+    # 96 contour samples a view and the 4 mm field at level 8)
     assert errs.mean() <= 3.0, errs.mean()
-    assert np.percentile(errs, 95) <= 10.0, np.percentile(errs, 95)
+    assert np.percentile(errs, 95) <= 8.0, np.percentile(errs, 95)
     assert np.mean(tips) <= 5.0, np.mean(tips)
 
 
