@@ -115,7 +115,7 @@ def scipy_peer(model, cams, level, n, seed=0, steps=30):
     P = random_poses(n, seed=seed + 1, spread=0.5)
     s = LMSettings(starts=(0.0,), max_steps=steps)
     free = free_dofs(True)
-    w = jnp.array([s.w_out, s.w_limit, s.w_cover, s.w_prior, s.w_couple], jnp.float32)
+    w = jnp.array([s.w_out, s.w_limit, s.w_cover, s.w_prior, s.w_couple, s.w_extend], jnp.float32)
     print(f"\n== lm (optimistix, jitted scan, one start, {steps} steps) vs scipy.optimize.least_squares ('lm'), "
           f"same residuals, level {level} ==")
     rows = []

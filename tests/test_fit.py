@@ -227,7 +227,7 @@ def test_explicit_jacobian_equals_autodiff(hand, field7, scene, cams4):
     rng = np.random.default_rng(3)
     p = jnp.asarray(base_pose()).at[6:].add(jnp.asarray(rng.normal(0, 0.3, 25), jnp.float32))
     p = p.at[0:3].add(jnp.array([4.0, -3.0, 2.0])).at[3:6].add(jnp.array([0.05, -0.1, 0.08]))
-    w = jnp.array([1.0, 3.0, 0.3, 0.05, 0.3], jnp.float32)
+    w = jnp.array([1.0, 3.0, 0.3, 0.05, 0.3, 0.2], jnp.float32)
     args = _Args(hand, F, p, jnp.asarray(base_pose()), cov, w, jnp.float32(12.0))
     n_out = int(jnp.sum(outside_distance(F, skin(hand, p)) > 0))
     assert n_out > 256  # so the truncated outside group (out_rows=256) drops rows

@@ -73,7 +73,9 @@ class LMSettings:
     ``w_out`` outside distance per vertex (mm), ``w_limit`` joint-limit violation (per
     degree), ``w_cover`` coverage: every silhouette contour sample should have a projected
     hand vertex near it (mm at the workspace, robustly capped at ``cover_cap_mm``), ``w_prior`` a weak pull toward the start pose
-    (per degree), ``w_couple`` the DIP ≈ ⅔ PIP coupling (per degree). ``max_steps`` caps LM iterations (static); ``rtol``/``atol`` stop it.
+    (per degree), ``w_couple`` the DIP ≈ ⅔ PIP coupling (per degree), ``w_extend`` finger
+    MP/PIP/DIP extension past straight (per degree; within the limits, but the silhouettes
+    cannot tell a straight finger from a small MP-back/PIP-forward zig-zag). ``max_steps`` caps LM iterations (static); ``rtol``/``atol`` stop it.
     ``starts``: the start hypotheses (objective ``full``), each a curl fraction (every
     digit's flexion DOFs moved that fraction of their upper limit) or a pair ``(proximal,
     distal)`` (finger MP and thumb CM/MP by the first, PIP/DIP and thumb IP by the
@@ -98,6 +100,7 @@ class LMSettings:
     w_cover: float = 0.3
     w_prior: float = 0.05
     w_couple: float = 0.3
+    w_extend: float = 0.5
     starts: tuple = ((0.0, 0.0), (0.25, 0.25), (0.5, 0.0), (0.0, 0.5), (0.5, 0.5), (0.25, 0.75), (0.75, 0.75))
     start_steps: int = 8
     cover_cap_mm: float = 12.0

@@ -11,7 +11,10 @@ Residual groups (``LMSettings``; ``objective="paper"`` keeps only the first):
 * prior: ``w_prior * (θ - θ_start) * 90° / range`` in degrees, a weak pull that fixes the directions the
   silhouettes leave undetermined;
 * coupling: ``w_couple * (θ_DIP - ⅔ θ_PIP)`` in degrees per finger, the DIP-PIP coupling of
-  real fingers, which removes the "bent at the wrong joint" minima a hull allows.
+  real fingers, which removes the "bent at the wrong joint" minima a hull allows;
+* extension: ``w_extend * relu(-θ)`` in degrees for the finger MP/PIP/DIP flexions: a
+  straight finger seen from the side lies in front of or behind the others, so a small
+  zig-zag (MP back, PIP forward) explains the silhouettes as well; this picks straight.
 
 The solve runs optimistix's LM one ``step`` at a time inside a jitted ``lax.scan`` with a
 static step cap, so the per-iteration trace (cost, inside rate, pose) comes out with the
@@ -42,6 +45,7 @@ N_CONTOUR = 224
 _DEG = 180.0 / math.pi
 _PIP = tuple(DOF_INDEX[f"{f}_pip_flex"] for f in FINGERS)
 _DIP = tuple(DOF_INDEX[f"{f}_dip_flex"] for f in FINGERS)
+_FLEX = tuple(DOF_INDEX[f"{f}_{j}_flex"] for f in FINGERS for j in ("mp", "pip", "dip"))
 
 
 class Coverage(eqx.Module):
@@ -162,7 +166,7 @@ class _Args(eqx.Module):
     base: jnp.ndarray  # (31,) pose the free DOFs are written into
     prior: jnp.ndarray  # (31,) start pose for the prior
     cover: Coverage
-    w: jnp.ndarray  # (5,) weights: out, limit, cover, prior, couple
+    w: jnp.ndarray  # (6,) weights: out, limit, cover, prior, couple, extend
     cap: jnp.ndarray  # coverage cap (mm)
 
 
@@ -267,6 +271,10 @@ def residuals_and_jacobian(x, args: _Args, *, free, objective, forearm=False, ou
         r.append(args.w[4] * _DEG * (pose[dip] - (2.0 / 3.0) * pose[pip]))
         Ef = jnp.eye(31, dtype=x.dtype)[:, fr]
         J.append(args.w[4] * _DEG * (Ef[dip] - (2.0 / 3.0) * Ef[pip]))
+        flex = jnp.asarray(_FLEX)
+        th_f = pose[flex]
+        r.append(args.w[5] * _DEG * jax.nn.relu(-th_f))
+        J.append(-args.w[5] * _DEG * (th_f < 0).astype(x.dtype)[:, None] * Ef[flex])
     return jnp.concatenate(r), jnp.concatenate(J, 0)
 
 
@@ -295,7 +303,7 @@ def _solve(model, field, pose0, prior, cover, settings: LMSettings, max_steps: i
     (max_steps + 1 rows), iterations, done)."""
     free = free_dofs(settings.freeze_wrist)
     w = jnp.array([settings.w_out, settings.w_limit, settings.w_cover, settings.w_prior,
-                   settings.w_couple], jnp.float32)
+                   settings.w_couple, settings.w_extend], jnp.float32)
     cap = jnp.asarray(settings.cover_cap_mm, jnp.float32)
     res = _explicit_fn(free, settings.objective, settings.forearm, settings.out_rows)
 
