@@ -299,3 +299,6 @@ def test_config_nested_arrays_and_unknown_keys(tmp_path):
     fast = load_config(root / "fast.toml").fit.lm
     assert fast == LMSettings(starts=((0.0, 0.0), (0.5, 0.0), (0.0, 0.5), (0.5, 0.5)), start_steps=6,
                               max_steps=15, refine=())
+    # a field finer than the octree is refused by name
+    with pytest.raises(JaxhandError, match="field_level"):
+        FitSettings(level=7, field_level=8)

@@ -32,9 +32,9 @@ METHODS = ("paper", "lm")
 class FitSettings:
     """Everything a frame's fit needs besides the data. ``method``: ``paper`` or ``lm``;
     ``level``: the octree's finest level; ``center``/``size``: the workspace cube (mm);
-    ``field_level``: the distance field's level (``None``: the octree's, at most 8, i.e.
-    2 mm cells for the 512 mm cube; a coarser field is faster to build, see
-    docs/fitting.md); ``paper``/``lm``: the methods' own settings."""
+    ``field_level``: the distance field's level (``None``: :func:`jaxhand.field.build_field`'s
+    default, the octree's level up to 8, i.e. 2 mm cells for the 512 mm cube; a coarser
+    field is faster to build, see docs/fitting.md); ``paper``/``lm``: the methods' own settings."""
 
     method: str = "lm"
     level: int = 7
@@ -51,12 +51,6 @@ class FitSettings:
             raise FitError(f"level must be in 1..9, got {self.level}")
         if self.field_level is not None and not (1 <= int(self.field_level) <= int(self.level)):
             raise FitError(f"field_level must be in 1..level ({self.level}), got {self.field_level}")
-
-    @property
-    def field_level_used(self) -> int:
-        """The distance field's level this frame's fit uses (:func:`jaxhand.field.build_field`'s
-        default when ``field_level`` is None)."""
-        return min(int(self.level), 8) if self.field_level is None else int(self.field_level)
 
 
 @jax.jit
@@ -77,7 +71,7 @@ def carve_and_field(masks, cameras: Sequence[Camera], settings: FitSettings, *, 
     jax.block_until_ready(vm)
     t_carve = _ms(t0)
     t0 = time.perf_counter()
-    field = build_field(vm, level=settings.field_level_used, center=center)
+    field = build_field(vm, level=settings.field_level, center=center)
     jax.block_until_ready(field)
     return vm, field, {"carve": t_carve, "field": _ms(t0)}
 
