@@ -30,7 +30,7 @@ def _parse(argv):
     ap.add_argument("--level", type=int, default=None, help="octree level (default 7: 4 mm voxels)")
     ap.add_argument("--field-level", type=int, default=None,
                     help="distance field level (default: the octree level, at most 8 = 2 mm cells; "
-                    "7 builds a level 8 model's field ~10x faster at 4 mm)")
+                    "7 builds a level 8 model's field ~13x faster at 4 mm)")
     ap.add_argument("--config", default=None, help="a TOML config (configs/default.toml is the default)")
     ap.add_argument("--capture", default=None, help="capture folder (masks or blue-board colour images); "
                     "omitted: the built-in default scene")

@@ -146,18 +146,23 @@ def assign_contours(cov: Coverage, cand):
 
 def _coverage_residuals(cov: Coverage, cand, assign, cap):
     """Per contour sample: distance (mm at the workspace) to its assigned projected
-    candidate, robustly capped (``cap * tanh(r / cap)``). The assignment (nearest
-    candidate) is made without gradient at every evaluation (so the cost is exact), and
-    the Jacobian flows only through the assigned points."""
-    from ..camera import Camera, project
+    candidate, robustly capped (``cap * tanh(r / cap)``), flattened (N * K,). The
+    assignment (nearest candidate) is made without gradient at every evaluation (so the
+    cost is exact), and the Jacobian flows only through the assigned points."""
+    return _coverage_terms(cov, cand[assign], cap)[0].reshape(-1)
 
-    def one(K, d, R, t, pts, s, j):
-        uv, _ = project(Camera(K, d, R, t), cand[j])
-        e = uv - pts
-        r = jnp.sqrt(jnp.sum(e * e, -1) + 1e-6) * s
-        return cap * jnp.tanh(r / cap)
 
-    return jax.vmap(one)(cov.K, cov.dist, cov.R, cov.t, cov.points, cov.mm_per_px, assign).reshape(-1)
+def _coverage_terms(cov: Coverage, pts, cap):
+    """The coverage residuals (N, K) of the assigned points ``pts`` (N, K, 3) and their
+    gradients with respect to those points (N, K, 3) (unused by callers that need only
+    the values, and then removed under ``jit``)."""
+    uv, Juv = _project_jac(cov, pts)
+    e = uv - cov.points
+    nrm = jnp.sqrt(jnp.sum(e * e, -1) + 1e-6)
+    sc = cov.mm_per_px[:, None]
+    t = jnp.tanh(nrm * sc / cap)
+    drc = (1.0 - t ** 2) * sc / nrm  # d rc / d e = drc * e
+    return cap * t, jnp.einsum("nk,nkc,nkcd->nkd", drc, e, Juv)
 
 
 class _Args(eqx.Module):
@@ -252,16 +257,9 @@ def residuals_and_jacobian(x, args: _Args, *, free, objective, forearm=False, ou
         if forearm:  # the stub moves with the wrist only
             angle = jnp.asarray(np.asarray(free) >= 6)
             Jc = jnp.where(angle[:, None, None] & (a >= n_vc)[None, :, None], 0.0, Jc)
-        nvw, k = assign.shape
-        uv, Juv = _project_jac(args.cover, pc.reshape(nvw, k, 3))
-        e = uv - args.cover.points
-        nrm = jnp.sqrt(jnp.sum(e * e, -1) + 1e-6)
-        sc = args.cover.mm_per_px[:, None]
-        rc = args.cap * jnp.tanh(nrm * sc / args.cap)
-        drc = (1.0 - jnp.tanh(nrm * sc / args.cap) ** 2) * sc / nrm  # d rc / d e = drc * e
-        dv = jnp.einsum("nk,nkc,nkcd->nkd", drc, e, Juv).reshape(-1, 3)  # (N*K, 3)
+        rc, dv = _coverage_terms(args.cover, pc.reshape(assign.shape + (3,)), args.cap)
         r.append(args.w[2] * rc.reshape(-1))
-        J.append(args.w[2] * jnp.einsum("sd,fsd->sf", dv, Jc))
+        J.append(args.w[2] * jnp.einsum("sd,fsd->sf", dv.reshape(-1, 3), Jc))
         rng_deg = _DEG * (model.upper[6:] - model.lower[6:])
         sp = args.w[3] * _DEG * (90.0 / rng_deg)
         r.append(sp * (th - args.prior[6:]))
