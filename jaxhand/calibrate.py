@@ -176,13 +176,13 @@ def detect_folder(board_dir, board: Board):
     Returns ``(camera_names, frames, sizes, detections)``: camera names (sub-folder names in
     natural order), all frame names, ``{camera: (width, height)}`` and
     ``{(camera, frame): corners (M, 2)}`` for the images where the board was found."""
-    from . import io
+    from . import files as io
 
     root = Path(board_dir)
     if not root.is_dir():
         raise CaptureError(f"{root}: board image folder not found")
     folders = sorted((p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".")),
-                     key=lambda p: io._natural_key(p.name))
+                     key=lambda p: io.natural_key(p.name))
     if not folders:
         raise CaptureError(f"{root}: no camera folders; expected {root}/<camera>/<frame>.png")
     names, sizes, detections, frames = [], {}, {}, set()
@@ -201,7 +201,7 @@ def detect_folder(board_dir, board: Board):
             c = detect_corners(img, board, where=str(p))
             if c is not None:
                 detections[(d.name, frame)] = c
-    return names, sorted(frames, key=io._natural_key), sizes, detections
+    return names, sorted(frames, key=io.natural_key), sizes, detections
 
 
 # --------------------------------------------------------------------------- geometry helpers
@@ -456,13 +456,13 @@ def calibrate_rig(detections: Mapping[tuple[str, str], np.ndarray], sizes: Mappi
     Raises :class:`CameraError` for a camera that never sees the board (or sees it in fewer
     than ``min_views`` images) and for a camera linked to the world by no shared board view.
     """
-    from . import io
+    from . import files as io
 
-    names = list(camera_names) if camera_names is not None else sorted(sizes, key=io._natural_key)
+    names = list(camera_names) if camera_names is not None else sorted(sizes, key=io.natural_key)
     if not detections:
         raise CameraError(f"the board ({board.cols}x{board.rows} inner corners) was not found in any image of "
                           f"cameras {names}; check --board (inner corners, not squares), focus and lighting")
-    frames_all = sorted({f for _, f in detections}, key=io._natural_key)
+    frames_all = sorted({f for _, f in detections}, key=io.natural_key)
     obj = board.object_points().astype(np.float32)
     per_cam = {}
     for n in names:
@@ -804,7 +804,7 @@ def make_example(out_dir, *, rig_name: str = "4view", n_poses: int = 16, board: 
     """Write a synthetic calibration example: ``out_dir/board/<camera>/<frame>.png`` and the
     cameras they were rendered with, ``out_dir/true_cameras.json``, expressed in the world of
     the first board pose (the calibration's default world). Returns the paths."""
-    from . import io
+    from . import files as io
 
     board = board or Board()
     out = Path(out_dir)
@@ -853,7 +853,7 @@ def _parser():
 
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
-    from . import io
+    from . import files as io
     from .errors import JaxhandError
 
     try:

@@ -7,7 +7,6 @@ Distortion is OpenCV's ``(k1, k2, p1, p2, k3)``.
 
 from __future__ import annotations
 
-import json
 import math
 from typing import Sequence
 
@@ -16,6 +15,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from .errors import CameraError
+from .files import write_json_atomic
+from .geometry import distort
 
 __all__ = [
     "Camera",
@@ -29,6 +30,7 @@ __all__ = [
     "cameras_to_dicts",
     "cameras_from_dicts",
     "stack_cameras",
+    "save_cameras_json",
 ]
 
 
@@ -71,11 +73,7 @@ def project(cam: Camera, points):
     zs = jnp.where(jnp.abs(z) < 1e-6, 1e-6, z)
     x = xc[..., 0] / zs
     y = xc[..., 1] / zs
-    k1, k2, p1, p2, k3 = (cam.dist[i] for i in range(5))
-    r2 = x * x + y * y
-    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
-    yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+    xd, yd = distort(x, y, cam.dist)
     K = cam.K
     u = K[0, 0] * xd + K[0, 2]
     v = K[1, 1] * yd + K[1, 2]
@@ -250,8 +248,9 @@ def stack_cameras(cams: Sequence[Camera]):
                   name=",".join(c.name for c in cams), width=w, height=h)
 
 
-def save_cameras_json(path, cams, workspace=None):  # pragma: no cover - thin wrapper
-    from .io import write_json_atomic
+def save_cameras_json(path, cams, workspace=None):
+    """Write ``cams`` (and an optional workspace ``{"center", "size"}``) as a capture's
+    ``cameras.json``, atomically."""
     doc = {"units": "mm", "cameras": cameras_to_dicts(cams)}
     if workspace is not None:
         doc["workspace"] = workspace

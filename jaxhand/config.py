@@ -11,7 +11,7 @@ import difflib
 from pathlib import Path
 
 from .errors import ConfigError
-from .io import read_toml
+from .files import read_toml
 from .fit.api import FitSettings
 from .fit.common import LMSettings, PaperSettings
 

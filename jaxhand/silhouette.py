@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 
 from .errors import CaptureError, SilhouetteError
+from .files import list_images, read_image
 
 __all__ = [
     "SilhouetteConfig",
@@ -309,8 +310,6 @@ class Footage:
     which some codecs do inexactly: prefer iteration)."""
 
     def __init__(self, sources: Mapping[str, str | Path]):
-        from . import io
-
         if not sources:
             raise SilhouetteError("open_footage: no sources given")
         self.camera_names = list(sources)
@@ -322,7 +321,7 @@ class Footage:
         for cam, p in self._paths.items():
             if p.is_dir():
                 try:
-                    files = io.list_images(p, where=f"{p} (camera {cam!r})")
+                    files = list_images(p, where=f"{p} (camera {cam!r})")
                 except CaptureError as e:
                     raise SilhouetteError(str(e)) from None
                 self._kind[cam] = "folder"
@@ -361,10 +360,8 @@ class Footage:
         return self.n_frames
 
     def _folder_image(self, cam, idx) -> np.ndarray:
-        from . import io
-
         try:
-            img = io.read_image(self._files[cam][idx])
+            img = read_image(self._files[cam][idx])
         except CaptureError as e:
             raise SilhouetteError(str(e)) from None
         if img.ndim == 2:

@@ -13,16 +13,22 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+from dataclasses import dataclass
 from typing import Sequence
 
+import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .camera import Camera, project
+from .camera import Camera, make_camera, project, rig
+from .capture import write_capture
 from .errors import JaxhandError
-from .hand import DOF_INDEX, DOF_NAMES, N_DOF, HandModel, default_hand, skin
-from .hand.model import matrix_to_rotvec
+from .geometry import matrix_to_rotvec, rotvec_to_matrix
+from .hand import DOF_INDEX, DOF_NAMES, N_DOF, TIP_NAMES, HandModel, default_hand, fingertips, skin
+from .hand.forearm import forearm_mesh, posed_forearm
+from .hand.profile import load_profile
+from .truth import pose_to_dict
 
 __all__ = ["render_silhouettes", "render_color", "project_mesh", "base_pose", "named_pose",
            "POSE_NAMES", "random_poses", "degrade", "Degradation", "simulate_capture",
@@ -120,7 +126,6 @@ def random_poses(n: int, *, seed: int = 0, spread: float = 0.5, model: HandModel
         if wrist_jitter_mm > 0:
             p[0:3] += rng.normal(0, wrist_jitter_mm, 3)
         if wrist_jitter_deg > 0:
-            from .hand.model import rotvec_to_matrix
             dR = np.asarray(rotvec_to_matrix(jnp.asarray(rng.normal(0, math.radians(wrist_jitter_deg), 3))))
             R = dR @ np.asarray(rotvec_to_matrix(jnp.asarray(p[3:6])))
             p[3:6] = matrix_to_rotvec(R)
@@ -222,8 +227,6 @@ def scene_mesh(model: HandModel, pose, *, forearm: bool | float = False):
     """``(verts (V', 3) world mm, faces)`` of what the cameras see: the posed hand and,
     with ``forearm`` (True, or a length in mm; True = 260 mm), the forearm stub of
     :mod:`jaxhand.hand.forearm` behind the wrist."""
-    from .hand.forearm import forearm_mesh, posed_forearm
-
     verts = np.asarray(_skin_jit(model, jnp.asarray(pose, jnp.float32)), np.float64)
     faces = np.asarray(model.faces)
     if forearm:
@@ -261,8 +264,6 @@ def render_color(model: HandModel, pose, cameras: Sequence[Camera], *, backgroun
     with a lighting gradient over the board and Gaussian pixel noise (the paper's §7.1
     set-up). Triangles are painted back to front with Lambert shading; the hand's pixels
     are exactly :func:`render_silhouettes`' mask."""
-    import cv2
-
     rng = np.random.default_rng(seed)
     w, h = cameras[0].width, cameras[0].height
     verts, f = scene_mesh(model, pose, forearm=forearm)
@@ -300,9 +301,6 @@ def render_color(model: HandModel, pose, cameras: Sequence[Camera], *, backgroun
 # degradations
 
 
-from dataclasses import dataclass, field as dc_field  # noqa: E402
-
-
 @dataclass(frozen=True)
 class Degradation:
     """Silhouette degradations for robustness studies (all off by default).
@@ -329,8 +327,6 @@ def _displace_outline(m, noise_px: float, rng):
     level set of its signed distance (px, > 0 inside) plus that displacement, so only
     pixels within ``3 * noise_px`` of the outline can change: no specks far from the hand
     (thresholding a blurred mask plus unbounded noise flips background pixels anywhere)."""
-    import cv2
-
     inside = (m > 0).astype(np.uint8)
     d_in = cv2.distanceTransform(inside, cv2.DIST_L2, 5)
     d_out = cv2.distanceTransform(1 - inside, cv2.DIST_L2, 5)
@@ -343,11 +339,6 @@ def _displace_outline(m, noise_px: float, rng):
 def degrade(masks: np.ndarray, deg: Degradation, cameras: Sequence[Camera] | None = None):
     """Apply ``deg`` to masks (N, H, W); returns ``(masks, cameras)`` where the cameras are
     perturbed when ``calib_*`` is set (else returned as given)."""
-    import cv2
-
-    from .camera import make_camera
-    from .hand.model import rotvec_to_matrix
-
     rng = np.random.default_rng(deg.seed)
     out = []
     for m in np.asarray(masks):
@@ -384,7 +375,6 @@ def degrade(masks: np.ndarray, deg: Degradation, cameras: Sequence[Camera] | Non
 def default_scene(rig_name: str = "4view"):
     """``(model, cameras, pose)`` of the built-in default scene: the default right hand
     in the paper's pose ``paper-mp10`` seen by the paper's rig."""
-    from .camera import rig
     return default_hand(), rig(rig_name), named_pose("paper-mp10")
 
 
@@ -393,25 +383,18 @@ def simulate_capture(out_dir, *, pose="paper-mp10", rig_name="4view", color=Fals
     """Render one frame and write it as a capture folder (masks or colour images, plus
     truth.json). ``forearm``: include the forearm stub (see :func:`scene_mesh`). Returns
     the path."""
-    from . import io as jio
-    from .camera import rig
-    from .hand import fingertips
-
     model = model or default_hand()
     cams = cameras if cameras is not None else rig(rig_name)
     p = named_pose(pose) if isinstance(pose, str) else np.asarray(pose, np.float32)
     imgs = (render_color(model, p, cams, seed=seed, forearm=forearm) if color
             else render_silhouettes(model, p, cams, forearm=forearm))
     truth = make_truth(model, p)
-    jio.write_capture(out_dir, cams, {frame: imgs}, truth=truth)
+    write_capture(out_dir, cams, {frame: imgs}, truth=truth)
     return out_dir
 
 
 def make_truth(model: HandModel, pose) -> dict:
     """The ``truth.json`` document of one frame: named pose (deg/mm) and fingertips."""
-    from .hand import TIP_NAMES, fingertips
-    from .io import pose_to_dict
-
     tips = np.asarray(fingertips(model, jnp.asarray(pose, jnp.float32)), np.float64)
     return {"pose": pose_to_dict(np.asarray(pose, np.float64), DOF_NAMES),
             "pose_units": {"angles": "deg", "lengths": "mm"},
@@ -442,9 +425,6 @@ def sequence_poses(n_frames: int, *, seed: int = 0, keys=("flat", "fist", "flat"
 def simulate_sequence(out_dir, n_frames: int = 100, *, rig_name="4view", seed=0, model=None, color=False,
                       forearm: bool | float = False):
     """Write a simulated sequence capture (frames ``000000``.., per-frame truth)."""
-    from . import io as jio
-    from .camera import rig
-
     model = model or default_hand()
     cams = rig(rig_name)
     P = sequence_poses(n_frames, seed=seed)
@@ -455,7 +435,7 @@ def simulate_sequence(out_dir, n_frames: int = 100, *, rig_name="4view", seed=0,
                         else render_silhouettes(model, p, cams, forearm=forearm))
         t = make_truth(model, p)
         truth[name] = {"pose": t["pose"], "fingertips_mm": t["fingertips_mm"]}
-    jio.write_capture(out_dir, cams, frames, truth={"pose_units": {"angles": "deg", "lengths": "mm"},
+    write_capture(out_dir, cams, frames, truth={"pose_units": {"angles": "deg", "lengths": "mm"},
                                                     "frames": truth})
     return out_dir
 
@@ -465,7 +445,6 @@ def _sim_hand(scale, profile):
     if scale is not None and profile is not None:
         raise JaxhandError("--scale and --hand: give one (a profile holds its own scale)")
     if profile is not None:
-        from .hand.profile import load_profile
         return load_profile(profile).model()
     if scale is not None:
         if not (0.5 <= scale <= 2.0):

@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .files import write_bytes_atomic
+
 __all__ = ["overlay", "save_overlay", "load_results", "plot_error_per_iteration", "plot_inside_per_iteration",
            "plot_level_tradeoff", "plot_error_vs_views", "plot_error_vs_noise", "plot_error_vs_degradation",
            "plot_paper_vs_lm", "plot_basins", "plot_results", "FIGURES"]
@@ -76,7 +78,6 @@ def save_overlay(path, model, pose, masks, cameras, *, truth=None, title=None, d
 def _save(fig, path: Path, dpi=110) -> Path:
     import io
 
-    from .io import write_bytes_atomic
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=dpi)
     return write_bytes_atomic(path, buf.getvalue())

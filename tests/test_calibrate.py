@@ -19,6 +19,7 @@ import pytest
 
 from jaxhand import calibrate as C
 from jaxhand import io
+from jaxhand.capture import read_cameras
 from jaxhand.errors import CameraError, JaxhandError
 
 BOARD = C.Board(9, 6, 25.0)
@@ -38,10 +39,9 @@ def test_cli_recovers_the_rig(example, capsys):
                  "--truth", str(example["true_cameras"]), "--workspace", "300"])
     printed = capsys.readouterr().out
     assert rc == 0 and "rms px" in printed and "same world frame" in printed
-    doc = json.loads(out.read_text())
-    cams, ws = io._parse_cameras_doc(doc, str(out))  # valid capture format
+    cams, ws = read_cameras(out)  # valid capture format
     assert ws["size"] == 300.0
-    true = io._parse_cameras_doc(json.loads(example["true_cameras"].read_text()), "truth")[0]
+    true = read_cameras(example["true_cameras"])[0]
     by_name = {c.name: c for c in true}
     cmp = C.compare_cameras(cams, [by_name[c.name] for c in cams], align=False)
     for name, d in cmp.items():
@@ -183,7 +183,7 @@ def test_carving_with_recovered_cameras_matches_true(example):
     from jaxhand.hand.model import matrix_to_rotvec, rotvec_to_matrix
     from jaxhand.sim import named_pose, render_silhouettes
 
-    true = io._parse_cameras_doc(json.loads(example["true_cameras"].read_text()), "truth")[0]
+    true = read_cameras(example["true_cameras"])[0]
     est = C.calibrate_rig(example["det"], example["sizes"], BOARD, camera_names=example["names"]).cameras
     est = [{c.name: c for c in est}[c.name] for c in true]
     # The truth is expressed in the first board pose; the rig preset's world (where the

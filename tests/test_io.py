@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jaxhand import io
+from jaxhand import capture as capture_format
+from jaxhand import files, io
 from jaxhand.camera import cameras_to_dicts, rig
 from jaxhand.errors import CaptureError, JaxhandError
 
@@ -97,7 +98,7 @@ def test_roundtrip_colour_sequence_truth_and_backgrounds(tmp_path):
 @pytest.mark.parametrize("exchange", [True, False])
 def test_rewrite_replaces_old_capture(capture, monkeypatch, exchange):
     if not exchange:  # the two-rename fallback used where renameat2 is missing
-        monkeypatch.setattr(io, "_exchange", lambda a, b: False)
+        monkeypatch.setattr(files, "_exchange", lambda a, b: False)
     io.write_capture(capture, small_cams(), {"a": masks()["000000"]})
     cap = io.read_capture(capture)
     assert cap.frames == ["a"] and cap.truth is None and cap.workspace is None
@@ -182,8 +183,6 @@ MALFORMED = {
 def test_malformed_capture_is_named(capture, case):
     breaker, pattern = MALFORMED[case]
     if case == "truth pose typo":
-        if io._lazy_dof_names() is None:
-            pytest.skip("jaxhand.hand not there yet: pose names are checked by pose_from_dict")
         pattern = "unknown DOF name 'index_mp_flx'; did you mean 'index_mp_flex'"
     breaker(capture)
     with pytest.raises(CaptureError, match=pattern) as info:
@@ -193,10 +192,8 @@ def test_malformed_capture_is_named(capture, case):
 
 def test_truth_pose_names_checked_on_use(capture):
     edit_json(capture / "truth.json", lambda d: d["pose"].update(index_mp_flx=d["pose"].pop("index_mp_flex")))
-    if io._lazy_dof_names() is None:
-        cap = io.read_capture(capture)
-        with pytest.raises(CaptureError, match="truth.json.*did you mean 'index_mp_flex'"):
-            cap.truth_pose("000000", NAMES)
+    with pytest.raises(CaptureError, match="truth.json.*did you mean 'index_mp_flex'"):
+        io.read_capture(capture)
 
 
 def test_unknown_frame_and_camera(capture):
@@ -266,7 +263,7 @@ def test_failure_mid_capture_keeps_old_capture(capture, monkeypatch):
             raise OSError("disk full")
         return real(path, img)
 
-    monkeypatch.setattr(io, "write_image_atomic", flaky)
+    monkeypatch.setattr(capture_format, "write_image_atomic", flaky)  # where write_capture looks it up
     with pytest.raises(OSError):
         io.write_capture(capture, small_cams(), {"z": masks()["000000"], "y": masks()["000001"]})
     monkeypatch.undo()

@@ -23,7 +23,8 @@ import numpy as np
 from ..errors import FitError
 from ..field import Field, field_direction, field_distance, field_inside
 from ..hand import DOF_NAMES, N_DOF, HandModel, fingertips, forward_kinematics, skin
-from ..hand.model import dof_frames, rotvec_to_matrix
+from ..geometry import matrix_to_rotvec_jax, rotvec_to_matrix
+from ..hand.model import blend_vertices, dof_frames
 
 __all__ = ["PaperSettings", "LMSettings", "FitResult", "outside_distance", "outside_penalty",
            "attraction_forces", "literal_torque", "inside_rate", "pose_errors", "free_dofs",
@@ -221,15 +222,10 @@ def literal_torque(model: HandModel, pose, forces):
     Fd = D @ Fb
     o, a = dof_frames(model, pose)
     T = jnp.sum(a * (Cd - jnp.cross(o, Fd)), axis=1)
-    v = _blend(kin, model)
+    v = blend_vertices(model, kin)
     F = jnp.sum(forces, axis=0)
     tau = jnp.sum(jnp.cross(v - pose[0:3], forces), axis=0)
     return T.at[0:3].set(F).at[3:6].set(tau)
-
-
-def _blend(kin, model):
-    from ..hand.model import _blend as blend
-    return blend(model, kin)
 
 
 def pose_errors(pose, truth, model: HandModel | None = None) -> dict:
@@ -261,17 +257,5 @@ def check_pose(pose, what="pose"):
 
 def rotate_wrist(pose, omega):
     """Left-multiply the wrist rotation by ``exp(omega)`` (world axis through the wrist)."""
-    from ..hand.model import matrix_to_rotvec  # noqa: F401  (numpy twin for I/O)
     R = rotvec_to_matrix(omega) @ rotvec_to_matrix(pose[3:6])
-    return pose.at[3:6].set(_matrix_to_rotvec_jax(R))
-
-
-def _matrix_to_rotvec_jax(R):
-    """Rotation matrix -> rotation vector, jittable; well-behaved for angles < π - ε."""
-    c = jnp.clip((jnp.trace(R) - 1.0) * 0.5, -1.0, 1.0)
-    th = jnp.arccos(c)
-    w = jnp.stack([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
-    s = jnp.sin(th)
-    small = th < 1e-4
-    scale = jnp.where(small, 0.5 + th * th / 12.0, th / (2.0 * jnp.where(small, 1.0, s)))
-    return w * scale
+    return pose.at[3:6].set(matrix_to_rotvec_jax(R))

@@ -213,13 +213,13 @@ def residuals_and_jacobian(x, args: _Args, *, free, objective, forearm=False, ou
     squares is continuous in the pose, and equals the full penalty while at most that many
     vertices are outside)."""
     from ..field import _trilinear
-    from ..hand.model import _blend, forward_kinematics, skin_pose_jacobian
+    from ..hand.model import blend_vertices, forward_kinematics, skin_pose_jacobian
 
     model = args.model
     fr = jnp.asarray(free)
     pose = _pose_of(x, args, free)
     kin = forward_kinematics(model, pose)
-    v = _blend(model, kin)
+    v = blend_vertices(model, kin)
     val, g = _trilinear(args.field, v)
     nv = v.shape[0]
     full = objective == "full"

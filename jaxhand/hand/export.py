@@ -2,23 +2,20 @@
 
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
+import trimesh
 
 from ..errors import JaxhandError
+from ..files import write_bytes_atomic
+from .model import skin
 
 _FORMATS = {".ply": "ply", ".glb": "glb", ".obj": "obj", ".stl": "stl"}
 
 
 def posed_trimesh(model, pose):
     """A ``trimesh.Trimesh`` of the hand at ``pose`` (world mm), via :func:`skin`."""
-    import trimesh
-
-    from .model import skin
-
     v = np.asarray(skin(model, np.asarray(pose, dtype=np.float32)), dtype=np.float64)
     return trimesh.Trimesh(v, model.faces, process=False)
 
@@ -35,14 +32,4 @@ def export_mesh(model, pose, path) -> Path:
     data = mesh.export(file_type=fmt)
     if isinstance(data, str):
         data = data.encode()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    return write_bytes_atomic(path, data)

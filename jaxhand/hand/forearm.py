@@ -18,6 +18,8 @@ import math
 import jax.numpy as jnp
 import numpy as np
 
+from ..geometry import rotvec_to_matrix
+
 __all__ = ["forearm_mesh", "forearm_points", "posed_forearm"]
 
 #: Semi-axes (mm) at the wrist crease and at the far end, radial (y) and dorsal (z).
@@ -75,8 +77,6 @@ def forearm_points(scale: float = 1.0, length: float = 260.0) -> np.ndarray:
 def posed_forearm(model, pose, pts):
     """World positions (P, 3) of hand-frame points ``pts`` carried by the wrist of
     ``pose`` (and the model's mirror for a left hand); jittable."""
-    from .model import rotvec_to_matrix
-
     pose = jnp.asarray(pose)
     R = rotvec_to_matrix(pose[3:6]) @ jnp.diag(model.mirror)
     return jnp.asarray(pts) @ R.T + pose[0:3]

@@ -14,13 +14,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..geometry import matrix_to_rotvec, rotvec_to_matrix, so3_left_jacobian
 from .mesh import build_mesh
 from .skeleton import (DIGITS, DOF_NAMES, N_DOF, HandShape, build_bones, joint_limits,
                        tip_bones)
 
 __all__ = ["HandModel", "default_hand", "build_hand", "skin", "skin_pose_jacobian", "forward_kinematics",
-           "joint_positions", "fingertips", "dof_frames", "rotvec_to_matrix",
-           "matrix_to_rotvec", "Kinematics"]
+           "blend_vertices", "joint_positions", "fingertips", "dof_frames", "rotvec_to_matrix",
+           "matrix_to_rotvec", "Kinematics", "StaticArray"]
 
 
 class StaticArray:
@@ -169,37 +170,6 @@ def _axis_rot(axis: int, ang):
     return jnp.stack([jnp.stack(r, -1) for r in rows], -2)
 
 
-def rotvec_to_matrix(r):
-    """Rotation vector (..., 3) -> matrix (..., 3, 3); smooth (finite derivatives) at 0."""
-    th2 = jnp.sum(r * r, axis=-1)
-    small = th2 < 1e-8
-    th2s = jnp.where(small, 1.0, th2)
-    th = jnp.sqrt(th2s)
-    a = jnp.where(small, 1.0 - th2 / 6.0, jnp.sin(th) / th)
-    b = jnp.where(small, 0.5 - th2 / 24.0, (1.0 - jnp.cos(th)) / th2s)
-    x, y, z = r[..., 0], r[..., 1], r[..., 2]
-    zero = jnp.zeros_like(x)
-    Kx = jnp.stack([jnp.stack([zero, -z, y], -1), jnp.stack([z, zero, -x], -1),
-                    jnp.stack([-y, x, zero], -1)], -2)
-    eye = jnp.eye(3, dtype=r.dtype)
-    return eye + a[..., None, None] * Kx + b[..., None, None] * (Kx @ Kx)
-
-
-def matrix_to_rotvec(R):
-    """Rotation matrix (3, 3) -> rotation vector (3,) (numpy, for I/O and set-up)."""
-    R = np.asarray(R, dtype=np.float64)
-    c = np.clip((np.trace(R) - 1) / 2, -1.0, 1.0)
-    th = np.arccos(c)
-    if th < 1e-8:
-        return np.zeros(3)
-    if np.pi - th < 1e-6:
-        w, v = np.linalg.eigh((R + R.T) / 2)
-        ax = v[:, np.argmax(w)]
-        return ax * th
-    ax = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]) / (2 * np.sin(th))
-    return ax * th
-
-
 # ----------------------------------------------------------------------------------
 # kinematics
 
@@ -257,7 +227,7 @@ def forward_kinematics(model: HandModel, pose) -> Kinematics:
 
 def _skin_autodiff(model: HandModel, pose) -> jnp.ndarray:
     kin = forward_kinematics(model, pose)
-    return _blend(model, kin)
+    return blend_vertices(model, kin)
 
 
 @jax.custom_jvp
@@ -274,20 +244,6 @@ def skin(model: HandModel, pose) -> jnp.ndarray:
     return _skin_autodiff(model, pose)
 
 
-def _left_jacobian(r):
-    """SO(3) left Jacobian (3, 3) of the rotation vector ``r``: ``ω = J_l(r) ṙ``."""
-    th2 = jnp.sum(r * r)
-    small = th2 < 1e-8
-    th2s = jnp.where(small, 1.0, th2)
-    th = jnp.sqrt(th2s)
-    a = jnp.where(small, 0.5 - th2 / 24.0, (1.0 - jnp.cos(th)) / th2s)
-    b = jnp.where(small, 1.0 / 6.0 - th2 / 120.0, (th - jnp.sin(th)) / (th2s * th))
-    x, y, z = r[0], r[1], r[2]
-    zero = jnp.zeros_like(x)
-    K = jnp.stack([jnp.stack([zero, -z, y]), jnp.stack([z, zero, -x]), jnp.stack([-y, x, zero])])
-    return jnp.eye(3, dtype=r.dtype) + a * K + b * (K @ K)
-
-
 def skin_pose_jacobian(model: HandModel, pose, kin: Kinematics | None = None, verts=None, rows=None):
     """``∂ skin / ∂ pose`` as (31, V, 3): column ``d`` is the velocity of every vertex per
     unit of DOF ``d``. Angle DOFs: ``a_d × (Q_vd - ω_vd o_d)`` with ``ω_vd`` the vertex's
@@ -300,7 +256,7 @@ def skin_pose_jacobian(model: HandModel, pose, kin: Kinematics | None = None, ve
     kin = forward_kinematics(model, pose) if kin is None else kin
     W, X = (model.weights, model.verts) if rows is None else (model.weights[rows], model.verts[rows])
     if verts is None:
-        verts = _blend(model, kin) if rows is None else _blend(model, kin)[rows]
+        verts = blend_vertices(model, kin) if rows is None else blend_vertices(model, kin)[rows]
     v = verts
     P = jnp.einsum("bij,vj->bvi", kin.skin_rot, X) + kin.skin_t[:, None]
     WP = W.T[:, :, None] * P  # (B, V, 3)
@@ -310,7 +266,7 @@ def skin_pose_jacobian(model: HandModel, pose, kin: Kinematics | None = None, ve
     J = jnp.cross(a[:, None, :], Q - om[:, :, None] * o[:, None, :])
     nv = v.shape[0]
     Jt = jnp.broadcast_to(jnp.eye(3, dtype=v.dtype)[:, None, :], (3, nv, 3))
-    w = _left_jacobian(pose[3:6]).T  # rows: world angular velocity per unit r_k
+    w = so3_left_jacobian(pose[3:6]).T  # rows: world angular velocity per unit r_k
     Jr = jnp.cross(w[:, None, :], (v - pose[0:3])[None])
     return J.at[0:3].set(Jt).at[3:6].set(Jr)
 
@@ -323,7 +279,7 @@ def _skin_jvp(primals, tangents):
     model, pose = primals
     dmodel, dpose = tangents
     kin = forward_kinematics(model, pose)
-    v = _blend(model, kin)
+    v = blend_vertices(model, kin)
     dv = jnp.zeros_like(v)
     if not _is_zero(dpose):
         J = skin_pose_jacobian(model, pose, kin, v)
@@ -341,7 +297,9 @@ def _skin_jvp(primals, tangents):
 skin.defjvp(_skin_jvp, symbolic_zeros=True)
 
 
-def _blend(model: HandModel, kin: Kinematics):
+def blend_vertices(model: HandModel, kin: Kinematics):
+    """The posed vertices (V, 3) of a :func:`forward_kinematics` result: each vertex moved by
+    the weight-blended transform of its bones (what :func:`skin` returns)."""
     B = kin.skin_rot.shape[0]
     T = jnp.concatenate([kin.skin_rot.reshape(B, 9), kin.skin_t], axis=1)  # (B, 12)
     Tv = model.weights @ T  # (V, 12): blended transforms

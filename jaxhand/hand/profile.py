@@ -32,7 +32,8 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
-from ..errors import ConfigError
+from ..errors import CaptureError, ConfigError
+from ..files import read_json, write_json_atomic
 from .model import HandModel, build_hand
 from .skeleton import FINGERS, HandShape
 
@@ -257,8 +258,6 @@ def profile_from_model(model: HandModel, scale: float | None = None, palm_width:
 def save_profile(path, profile: HandProfile) -> Path:
     """Write a profile as JSON (atomically). ``summary_mm`` (the model's
     :func:`hand_dims`) is written for reading and ignored when loading."""
-    from ..io import write_json_atomic
-
     dims = hand_dims(profile.model())
     doc = {"format": PROFILE_FORMAT, "side": profile.side,
            "scale": round(profile.scale, 6), "palm_width": round(profile.palm_width, 6),
@@ -275,9 +274,6 @@ def load_profile(path) -> HandProfile:
     """Read a profile JSON. Missing file, bad JSON, unknown keys or bones, non-finite or
     implausible values raise :class:`jaxhand.ConfigError` naming the file and the key.
     ``lengths_mm`` may list some bones only; the rest are ``scale`` times the template's."""
-    from ..errors import CaptureError
-    from ..io import read_json
-
     p = Path(path)
     try:
         doc = read_json(p, what="hand profile")

@@ -15,6 +15,8 @@ import math
 
 import numpy as np
 
+from ..geometry import rotation_about
+
 FINGERS = ("index", "middle", "ring", "little")
 DIGITS = ("thumb",) + FINGERS
 TIP_NAMES = DIGITS
@@ -118,13 +120,6 @@ class HandShape:
         return self.scale * (self.mp_xy[1][0] + sum(self.seg_len[1]))
 
 
-def _rot(axis, ang):
-    axis = np.asarray(axis, dtype=np.float64)
-    axis = axis / np.linalg.norm(axis)
-    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + math.sin(ang) * K + (1 - math.cos(ang)) * K @ K
-
-
 @dataclasses.dataclass(frozen=True)
 class Bone:
     name: str
@@ -145,9 +140,9 @@ def build_bones(shape: HandShape) -> list[Bone]:
     # in-plane perpendicular, z dorsal) carries the two CM DOFs: flexion turns the thumb
     # across the palm (about -z), palmar abduction lifts it off the palm (about y). The
     # metacarpal is then pronated (rolled) so MP/IP flexion curl the thumb toward the palm.
-    F = _rot([0, 0, 1], math.radians(shape.thumb_spread_deg)) @ _rot(
+    F = rotation_about([0, 0, 1], math.radians(shape.thumb_spread_deg)) @ rotation_about(
         [0, 1, 0], math.radians(shape.thumb_dip_deg))
-    Rt = F @ _rot([1, 0, 0], -math.radians(shape.thumb_roll_deg))
+    Rt = F @ rotation_about([1, 0, 0], -math.radians(shape.thumb_roll_deg))
     p = s * np.asarray(shape.thumb_cm, dtype=np.float64)
     bones.append(Bone("thumb_cm", 0, p.copy(), F, 0.0,
                       ((DOF_INDEX["thumb_cm_flex"], 2, -1.0), (DOF_INDEX["thumb_cm_abd"], 1, 1.0)), "thumb"))
