@@ -31,7 +31,14 @@ __all__ = [
     "cameras_from_dicts",
     "stack_cameras",
     "save_cameras_json",
+    "WORKSPACE_SIZE_MM",
+    "WORKSPACE_CENTER",
 ]
+
+#: The default workspace: the root octant's edge (mm; the paper's 512 mm cube) and its
+#: centre, where every rig preset looks.
+WORKSPACE_SIZE_MM = 512.0
+WORKSPACE_CENTER = (0.0, 0.0, 0.0)
 
 
 class Camera(eqx.Module):

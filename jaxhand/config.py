@@ -7,15 +7,13 @@ refused with the closest valid key suggested.
 from __future__ import annotations
 
 import dataclasses
-import difflib
 from pathlib import Path
 
-from .errors import ConfigError
-from .files import read_toml
-from .fit.api import FitSettings
-from .fit.common import LMSettings, PaperSettings
+from .errors import ConfigError, JaxhandError
+from .files import check_keys, read_toml
+from .fit import FitSettings, LMSettings, PaperSettings
 
-__all__ = ["Config", "load_config", "DEFAULT_CONFIG"]
+__all__ = ["Config", "load_config", "build_settings", "DEFAULT_CONFIG"]
 
 DEFAULT_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "default.toml"
 
@@ -32,18 +30,30 @@ def _frozen(v):
     return tuple(_frozen(x) for x in v) if isinstance(v, list) else v
 
 
-def _build(cls, table: dict, where: str):
-    names = {f.name: f for f in dataclasses.fields(cls)}
+def build_settings(cls, table, where: str, **extra):
+    """A frozen settings dataclass ``cls`` from a TOML table: the one builder of jaxhand's
+    configs (fit configs and sweep configs alike).
+
+    Unknown keys are refused with the closest valid key suggested; arrays (nested too)
+    become tuples; an integer where the field's default is a float becomes a float (``1``
+    and ``1.0`` are the same setting and hash alike); ``extra`` keyword arguments are
+    passed as they are (and may not be given in the table). Any error the class raises is
+    a :class:`ConfigError` prefixed by ``where``."""
+    if not isinstance(table, dict):
+        raise ConfigError(f"{where}: expected a table, got {type(table).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    check_keys(table, [n for n in fields if n not in extra], where, error=ConfigError)
     kw = {}
     for k, v in table.items():
-        if k not in names:
-            close = difflib.get_close_matches(k, names, n=1)
-            hint = f"; did you mean {close[0]!r}?" if close else ""
-            raise ConfigError(f"{where}: unknown key {k!r}{hint} (allowed: {sorted(names)})")
-        kw[k] = _frozen(v)
+        default = fields[k].default
+        v = _frozen(v)
+        if isinstance(default, float) and isinstance(v, int) and not isinstance(v, bool):
+            v = float(v)
+        kw[k] = v
+    kw.update(extra)
     try:
         return cls(**kw)
-    except (TypeError, ValueError) as e:
+    except (TypeError, ValueError, JaxhandError) as e:
         raise ConfigError(f"{where}: {e}") from None
 
 
@@ -55,17 +65,11 @@ def load_config(path=None) -> Config:
         path = DEFAULT_CONFIG
     p = Path(path)
     doc = read_toml(p, what="config")
-    allowed = {"scene", "fit", "paper", "lm"}
-    for k in doc:
-        if k not in allowed:
-            close = difflib.get_close_matches(k, allowed, n=1)
-            raise ConfigError(f"config {p}: unknown table [{k}]" + (f"; did you mean [{close[0]}]?" if close else ""))
+    check_keys(doc, ("scene", "fit", "paper", "lm"), f"config {p}", error=ConfigError, what="table")
     scene = doc.get("scene", {})
-    bad = set(scene) - {"pose", "rig"}
-    if bad:
-        raise ConfigError(f"config {p}: [scene] unknown key(s) {sorted(bad)} (allowed: pose, rig)")
-    paper = _build(PaperSettings, doc.get("paper", {}), f"config {p} [paper]")
-    lm = _build(LMSettings, doc.get("lm", {}), f"config {p} [lm]")
+    check_keys(scene, ("pose", "rig"), f"config {p} [scene]", error=ConfigError)
+    paper = build_settings(PaperSettings, doc.get("paper", {}), f"config {p} [paper]")
+    lm = build_settings(LMSettings, doc.get("lm", {}), f"config {p} [lm]")
     fit_tab = dict(doc.get("fit", {}))
-    fit = _build(FitSettings, {**fit_tab, "paper": paper, "lm": lm}, f"config {p} [fit]")
+    fit = build_settings(FitSettings, fit_tab, f"config {p} [fit]", paper=paper, lm=lm)
     return Config(fit=fit, scene_pose=scene.get("pose", "paper-mp10"), scene_rig=scene.get("rig", "4view"))

@@ -19,14 +19,11 @@ from ..carve import carve
 from ..errors import FitError
 from ..field import build_field
 from ..hand import HandModel, default_hand
-from .common import FitResult, LMSettings, PaperSettings, check_pose
+from .common import METHODS, FitResult, LMSettings, PaperSettings, check_pose, needs_coverage
 from .lm import fit_lm, make_coverage
 from .paper import fit_paper
 
 __all__ = ["FitSettings", "fit_frame", "carve_and_field", "hand_centre", "METHODS"]
-
-METHODS = ("paper", "lm")
-
 
 @dataclasses.dataclass(frozen=True)
 class FitSettings:
@@ -99,8 +96,7 @@ def fit_frame(masks, cameras: Sequence[Camera], init_pose, settings: FitSettings
     if settings.method == "paper":
         res = fit_paper(model, field, p0, settings.paper)
     else:
-        cov = make_coverage(masks, cameras, settings.center) if (
-            settings.lm.objective == "full" and settings.lm.w_cover > 0) else None
+        cov = make_coverage(masks, cameras, settings.center) if needs_coverage("lm", settings.lm) else None
         res = fit_lm(model, field, p0, settings.lm, coverage=cov)
     jax.block_until_ready(res.pose)
     t_fit = _ms(t0)

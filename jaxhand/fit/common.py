@@ -28,10 +28,20 @@ from ..hand.model import blend_vertices, dof_frames
 
 __all__ = ["PaperSettings", "LMSettings", "FitResult", "outside_distance", "outside_penalty",
            "attraction_forces", "literal_torque", "inside_rate", "pose_errors", "free_dofs",
-           "FINGER_DOFS", "ALL_DOFS"]
+           "FINGER_DOFS", "ALL_DOFS", "METHODS", "needs_coverage"]
 
 FINGER_DOFS = tuple(range(6, N_DOF))
 ALL_DOFS = tuple(range(N_DOF))
+
+
+#: The fitting methods, as named in settings, configs and the command line.
+METHODS = ("paper", "lm")
+
+
+def needs_coverage(method: str, settings) -> bool:
+    """Whether ``method`` with its ``settings`` (:class:`LMSettings` for ``lm``) uses the
+    silhouette coverage data (:func:`jaxhand.fit.make_coverage`)."""
+    return method == "lm" and settings.objective == "full" and settings.w_cover > 0
 
 
 def free_dofs(freeze_wrist: bool) -> tuple[int, ...]:
