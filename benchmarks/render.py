@@ -11,7 +11,8 @@ import numpy as np
 
 from jaxhand import rig
 from jaxhand.hand import default_hand
-from jaxhand.sim import POSE_NAMES, named_pose, project_mesh, rasterize, render_silhouettes, _skin_jit
+from jaxhand.render import posed_vertices, project_mesh, rasterize, render_silhouettes
+from jaxhand.sim import POSE_NAMES, named_pose
 
 
 def median_ms(f, n=20):
@@ -37,7 +38,7 @@ def main():
     for name in POSE_NAMES:
         p = named_pose(name)
         t_full = median_ms(lambda: render_silhouettes(model, p, cams))
-        uv, _ = project_mesh(_skin_jit(model, p), cams)
+        uv, _ = project_mesh(posed_vertices(model, p), cams)
         t_r = median_ms(lambda: [rasterize(uv[i], model.faces, 640, 480) for i in range(4)])
         t_c = median_ms(lambda: [cv2_fill(uv[i], model.faces, 640, 480) for i in range(4)], n=5)
         a = rasterize(uv[0], model.faces, 640, 480) > 0

@@ -1,11 +1,9 @@
-"""The hand-pose simulator: pose -> multi-view silhouettes (and colour frames), pose
-sources (the paper's named poses, a natural random sampler), silhouette degradations, and
-``python -m jaxhand.sim`` which writes a capture.
+"""The hand-pose simulator: pose sources (the paper's named poses, a natural random
+sampler, smooth sequences), silhouette degradations, simulated captures, and
+``python -m jaxhand.sim`` which writes one.
 
-Rasterisation is exact at pixel centres: a pixel is hand iff its centre (integer
-coordinates) lies inside some projected front-facing triangle. It runs as a vectorised
-scanline fill (one span per triangle and row, a difference array per row), so it does not
-depend on OpenCV's polygon rules.
+The renderers themselves (exact silhouettes, blue-board colour frames) are
+:mod:`jaxhand.render`; their names are re-exported here.
 """
 
 from __future__ import annotations
@@ -17,22 +15,23 @@ from dataclasses import dataclass
 from typing import Sequence
 
 import cv2
-import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .camera import Camera, make_camera, project, rig
+from .camera import Camera, make_camera, rig
 from .capture import write_capture
 from .errors import JaxhandError
 from .geometry import matrix_to_rotvec, rotvec_to_matrix
-from .hand import DOF_INDEX, DOF_NAMES, N_DOF, TIP_NAMES, HandModel, default_hand, fingertips, skin
-from .hand.forearm import forearm_mesh, posed_forearm
+from .hand import DOF_INDEX, DOF_NAMES, N_DOF, TIP_NAMES, HandModel, default_hand, fingertips
 from .hand.profile import load_profile
+from .render import (BLUE_RGB, SKIN_RGB, project_mesh, rasterize, render_color, render_mesh_color,
+                     render_mesh_silhouettes, render_silhouettes, scene_mesh)
 from .truth import pose_to_dict
 
 __all__ = ["render_silhouettes", "render_color", "project_mesh", "base_pose", "named_pose",
            "POSE_NAMES", "random_poses", "degrade", "Degradation", "simulate_capture",
-           "default_scene", "rasterize", "sequence_poses", "simulate_sequence", "scene_mesh"]
+           "default_scene", "rasterize", "sequence_poses", "simulate_sequence", "scene_mesh",
+           "render_mesh_silhouettes", "render_mesh_color", "make_truth", "BLUE_RGB", "SKIN_RGB"]
 
 # ----------------------------------------------------------------------------------
 # poses
@@ -132,169 +131,6 @@ def random_poses(n: int, *, seed: int = 0, spread: float = 0.5, model: HandModel
         fin = slice(6, N_DOF)
         p[fin] = np.clip(p[fin], lo[fin], hi[fin])
     return out.astype(np.float32)
-
-
-# ----------------------------------------------------------------------------------
-# rasterisation
-
-
-@jax.jit
-def _project_all(cams_K, cams_d, cams_R, cams_t, verts):
-    def one(K, d, R, t):
-        return project(Camera(K, d, R, t), verts)
-    return jax.vmap(one)(cams_K, cams_d, cams_R, cams_t)
-
-
-def project_mesh(verts, cameras: Sequence[Camera]):
-    """Project (V, 3) world vertices into every camera: ``(uv (N, V, 2), depth (N, V))``
-    as float64 numpy arrays."""
-    K = jnp.stack([c.K for c in cameras]); d = jnp.stack([c.dist for c in cameras])
-    R = jnp.stack([c.R for c in cameras]); t = jnp.stack([c.t for c in cameras])
-    uv, z = _project_all(K, d, R, t, jnp.asarray(verts, jnp.float32))
-    return np.asarray(uv, np.float64), np.asarray(z, np.float64)
-
-
-def rasterize(uv: np.ndarray, faces: np.ndarray, width: int, height: int, *, cull=True) -> np.ndarray:
-    """Fill the triangles ``uv[faces]`` into a (height, width) uint8 mask (255 = covered).
-
-    A pixel is set iff its centre (integer coordinates) is inside a triangle (closed on
-    the left of each row's span, exact up to float rounding). With ``cull`` only
-    counter-clockwise-in-the-image triangles (front faces of an outward mesh seen by an
-    OpenCV camera, whose image y points down) are drawn; the union of the front faces of a
-    closed surface is its silhouette.
-    """
-    tri = uv[faces]  # (F, 3, 2)
-    if cull:
-        e1 = tri[:, 1] - tri[:, 0]
-        e2 = tri[:, 2] - tri[:, 0]
-        cross = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
-        tri = tri[cross < 0]  # y down flips the sign: front faces have cross < 0
-    mask = np.zeros((height, width), np.uint8)
-    if len(tri) == 0:
-        return mask
-    ys = tri[..., 1]
-    r0 = np.maximum(np.ceil(ys.min(1)), 0).astype(np.int64)
-    r1 = np.minimum(np.floor(ys.max(1)), height - 1).astype(np.int64)
-    nrow = np.maximum(r1 - r0 + 1, 0)
-    keep = nrow > 0
-    tri, r0, nrow = tri[keep], r0[keep], nrow[keep]
-    if len(tri) == 0:
-        return mask
-    tid = np.repeat(np.arange(len(tri)), nrow)
-    row = r0[tid] + (np.arange(tid.size) - np.repeat(np.cumsum(nrow) - nrow, nrow))
-    y = row.astype(np.float64)
-    xl = np.full(tid.size, np.inf)
-    xr = np.full(tid.size, -np.inf)
-    for a, b in ((0, 1), (1, 2), (2, 0)):
-        pa, pb = tri[tid, a], tri[tid, b]
-        ya, yb = pa[:, 1], pb[:, 1]
-        lo, hi = np.minimum(ya, yb), np.maximum(ya, yb)
-        hit = (y >= lo) & (y <= hi) & (hi > lo)
-        t = np.where(hit, (y - ya) / np.where(hi > lo, yb - ya, 1.0), 0.0)
-        x = pa[:, 0] + t * (pb[:, 0] - pa[:, 0])
-        xl = np.where(hit, np.minimum(xl, x), xl)
-        xr = np.where(hit, np.maximum(xr, x), xr)
-    c0 = np.maximum(np.ceil(xl), 0).astype(np.int64)
-    c1 = np.minimum(np.floor(xr), width - 1).astype(np.int64)
-    ok = c1 >= c0
-    row, c0, c1 = row[ok], c0[ok], c1[ok]
-    if row.size == 0:
-        return mask
-    # Difference array over the touched bounding box only, cumulated along rows.
-    y0, y1 = row.min(), row.max() + 1
-    x0, x1 = c0.min(), c1.max() + 2
-    bw = x1 - x0
-    lin0 = (row - y0) * bw + (c0 - x0)
-    lin1 = (row - y0) * bw + (c1 + 1 - x0)
-    n = (y1 - y0) * bw
-    diff = (np.bincount(lin0, minlength=n) - np.bincount(lin1, minlength=n)).reshape(y1 - y0, bw)
-    cov = np.cumsum(diff, axis=1)[:, : bw - 1] > 0
-    mask[y0:y1, x0:x1 - 1][cov] = 255
-    return mask
-
-
-_skin_jit = jax.jit(skin)
-
-
-def _check_in_front(depth, cameras):
-    for i, c in enumerate(cameras):
-        if np.any(depth[i] <= 1.0):
-            raise JaxhandError(f"camera {c.name!r}: part of the hand is behind the camera "
-                               f"(min depth {depth[i].min():.1f} mm); move the hand or the camera")
-
-
-def scene_mesh(model: HandModel, pose, *, forearm: bool | float = False):
-    """``(verts (V', 3) world mm, faces)`` of what the cameras see: the posed hand and,
-    with ``forearm`` (True, or a length in mm; True = 260 mm), the forearm stub of
-    :mod:`jaxhand.hand.forearm` behind the wrist."""
-    verts = np.asarray(_skin_jit(model, jnp.asarray(pose, jnp.float32)), np.float64)
-    faces = np.asarray(model.faces)
-    if forearm:
-        length = 260.0 if forearm is True else float(forearm)
-        fv, ff = forearm_mesh(model.shape.scale, length)
-        fw = np.asarray(posed_forearm(model, jnp.asarray(pose, jnp.float32), fv), np.float64)
-        faces = np.concatenate([faces, ff + len(verts)])
-        verts = np.concatenate([verts, fw])
-    return verts, faces
-
-
-def render_silhouettes(model: HandModel, pose, cameras: Sequence[Camera], *,
-                       forearm: bool | float = False) -> np.ndarray:
-    """One uint8 mask per camera, (N, H, W), 255 where the posed hand covers the pixel
-    centre, 0 elsewhere. All cameras must share one image size. ``forearm``: also render
-    the forearm stub (see :func:`scene_mesh`), as real silhouettes hold the forearm."""
-    sizes = {(c.width, c.height) for c in cameras}
-    if len(sizes) != 1:
-        raise JaxhandError(f"render_silhouettes: cameras have different sizes {sorted(sizes)}")
-    w, h = sizes.pop()
-    verts, faces = scene_mesh(model, pose, forearm=forearm)
-    uv, depth = project_mesh(verts, cameras)
-    _check_in_front(depth, cameras)
-    return np.stack([rasterize(uv[i], faces, w, h) for i in range(len(cameras))])
-
-
-BLUE_RGB = (30, 90, 190)
-SKIN_RGB = (215, 160, 120)
-
-
-def render_color(model: HandModel, pose, cameras: Sequence[Camera], *, background=BLUE_RGB,
-                 skin_rgb=SKIN_RGB, light=(0.3, -0.5, 0.8), gradient=0.25, noise=3.0,
-                 seed=0, forearm: bool | float = False) -> np.ndarray:
-    """Shaded colour frames (N, H, W, 3) uint8 RGB (jaxhand's in-memory colour order) of the hand in front of a blue board,
-    with a lighting gradient over the board and Gaussian pixel noise (the paper's §7.1
-    set-up). Triangles are painted back to front with Lambert shading; the hand's pixels
-    are exactly :func:`render_silhouettes`' mask."""
-    rng = np.random.default_rng(seed)
-    w, h = cameras[0].width, cameras[0].height
-    verts, f = scene_mesh(model, pose, forearm=forearm)
-    uv, depth = project_mesh(verts, cameras)
-    _check_in_front(depth, cameras)
-    tri = verts[f]
-    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-    L = np.asarray(light, np.float64)
-    L /= np.linalg.norm(L)
-    out = []
-    yy, xx = np.mgrid[0:h, 0:w]
-    for i, cam in enumerate(cameras):
-        shade_bg = 1.0 - gradient * (0.5 * xx / w + 0.5 * yy / h)
-        img = np.asarray(background, np.float64)[None, None] * shade_bg[..., None]
-        img = img.astype(np.float32)
-        hand = np.zeros((h, w, 3), np.float32)
-        order = np.argsort(-depth[i][f].mean(1))
-        lam = 0.35 + 0.65 * np.abs(n @ L)
-        pts = np.round(uv[i][f] * 16).astype(np.int32)
-        for k in order:
-            col = tuple(float(c) * lam[k] for c in skin_rgb)
-            cv2.fillConvexPoly(hand, pts[k], col, lineType=cv2.LINE_8, shift=4)
-        m = rasterize(uv[i], f, w, h) > 0
-        # Pixels of the exact mask that painting missed get the mean skin shade.
-        miss = m & (hand.sum(-1) == 0)
-        hand[miss] = np.asarray(skin_rgb, np.float32) * 0.7
-        img[m] = hand[m]
-        img += rng.normal(0, noise, img.shape).astype(np.float32)
-        out.append(np.clip(img, 0, 255).astype(np.uint8))
-    return np.stack(out)
 
 
 # ----------------------------------------------------------------------------------

@@ -16,7 +16,7 @@ import numpy as np
 
 from .files import write_bytes_atomic
 
-__all__ = ["overlay", "save_overlay", "load_results", "plot_error_per_iteration", "plot_inside_per_iteration",
+__all__ = ["overlay", "save_overlay", "load_results", "select_rows", "plot_error_per_iteration", "plot_inside_per_iteration",
            "plot_level_tradeoff", "plot_error_vs_views", "plot_error_vs_noise", "plot_error_vs_degradation",
            "plot_paper_vs_lm", "plot_basins", "plot_results", "FIGURES"]
 
@@ -110,7 +110,9 @@ def load_results(results) -> dict:
     return out
 
 
-def _sel(r: dict, mask) -> dict:
+def select_rows(r: dict, mask) -> dict:
+    """The rows of a loaded results table (:func:`load_results`) where ``mask`` (rows,) is
+    true, as a table of the same columns."""
     idx = np.nonzero(mask)[0]
     return {k: (v[idx] if isinstance(v, np.ndarray) else [v[i] for i in idx]) for k, v in r.items()}
 
@@ -142,7 +144,7 @@ def _per_method_traces(r, col, ylabel, title, ylim=None):
     axes = fig.subplots(1, len(methods), squeeze=False, sharey=True)[0]
     for ax, m in zip(axes, methods):
         for j, lv in enumerate(levels):
-            s = _sel(r, (r["method"] == m) & (r["level"] == lv) & _ok(r))
+            s = select_rows(r, (r["method"] == m) & (r["level"] == lv) & _ok(r))
             if not len(s["level"]):
                 continue
             a = _traces(s, col)
@@ -280,12 +282,12 @@ def plot_paper_vs_lm(results, *, level: int | None = None):
     r = load_results(results)
     levels = sorted(set(r["level"].tolist()))
     level = level if level is not None else min(levels, key=lambda lv: abs(lv - 7))
-    r = _sel(r, (r["level"] == level) & _ok(r))
+    r = select_rows(r, (r["level"] == level) & _ok(r))
     fig = _figure(9.0, 3.6)
     a1, a2 = fig.subplots(1, 2, sharey=True)
     for j, m in enumerate(_methods(r)):
         c = _COLORS[j % len(_COLORS)]
-        s = _sel(r, r["method"] == m)
+        s = select_rows(r, r["method"] == m)
         a = _traces(s, "trace_err_mean_deg")
         mean = np.nanmean(a, 0)
         x = np.arange(a.shape[1])

@@ -5,6 +5,9 @@ line, quads split into triangles, each end closed by a shrinking cap. Parts over
 they join (a finger's base lies inside the palm); silhouettes and carving only see the
 union. Every vertex has a primary bone (the paper's rigid attachment) and, within a few
 mm of a joint, a linear blend with the neighbouring bone so a flexed joint does not tear.
+
+What it does not hold: the bone tree (:mod:`jaxhand.hand.skeleton`) or skinning
+(:mod:`jaxhand.hand.model`).
 """
 
 from __future__ import annotations
@@ -110,12 +113,38 @@ def _chain_weights(u, bounds, bone_ids, blends, nb):
 def build_mesh(shape: HandShape, bones: list[Bone]):
     """Returns ``(verts (V,3), faces (F,3), weights (V,B), part (V,))`` at pose 0 in the
     right-hand frame, mm. ``part``: 0 palm, 1 thumb, 2.. fingers."""
-    s = shape.scale
-    nb = len(bones)
     bi = {b.name: i for i, b in enumerate(bones)}
-    B = _Builder(nb)
+    B = _Builder(len(bones))
+    _add_palm(B, shape, bi)
+    for fi, f in enumerate(FINGERS):
+        _add_finger(B, shape, bones, bi, fi, f)
+    _add_thumb(B, shape, bones, bi)
+    return B.result()
 
-    # --- palm -----------------------------------------------------------------
+
+def _palm_weights(x, xend, yy, fy, bi, nb):
+    """Per-vertex weights (K, nb) of one palm ring: the palm near the wrist, the
+    metacarpals toward the knuckles, shared between neighbours by the radial position."""
+    Kp = len(yy)
+    m = _smoothstep((x - 0.35 * xend) / (0.55 * xend))
+    hat = np.zeros((Kp, 4))
+    for k in range(Kp):
+        yk = np.clip(yy[k], fy[3], fy[0])
+        for j in range(3):
+            lo, hi = fy[j + 1], fy[j]
+            if lo <= yk <= hi:
+                t = (yk - lo) / (hi - lo)
+                hat[k, j], hat[k, j + 1] = t, 1 - t
+                break
+    w = np.zeros((Kp, nb))
+    w[:, bi["palm"]] = 1 - m
+    for j, f in enumerate(FINGERS):
+        w[:, bi[f"{f}_meta"]] = m * hat[:, j]
+    return w
+
+
+def _add_palm(B: _Builder, shape: HandShape, bi):
+    s = shape.scale
     Kp = 28
     fy = np.array([s * shape.mp_xy[i][1] for i in range(4)])
     fx = np.array([s * shape.mp_xy[i][0] for i in range(4)])
@@ -125,7 +154,6 @@ def build_mesh(shape: HandShape, bones: list[Bone]):
     half_t = 0.5 * s * shape.palm_thickness
     nrp = 15
     rings, wts = [], []
-    meta_ids = [bi[f"{f}_meta"] for f in FINGERS]
     for i in range(nrp):
         sf = i / (nrp - 1)
         wy0 = 0.5 * s * shape.palm_width_wrist
@@ -142,51 +170,38 @@ def build_mesh(shape: HandShape, bones: list[Bone]):
         order = np.argsort(fy)
         xend = np.interp(yy, fy[order], fx[order])
         x = 0.0 + sf * xend
-        pts = np.stack([x, yy, zz], 1)
-        rings.append(pts)
-        # Weight: palm near the wrist, metacarpals toward the knuckles, shared by y.
-        m = _smoothstep((x - 0.35 * xend) / (0.55 * xend))
-        hat = np.zeros((Kp, 4))
-        for k in range(Kp):
-            yk = np.clip(yy[k], fy[3], fy[0])
-            for j in range(3):
-                lo, hi = fy[j + 1], fy[j]
-                if lo <= yk <= hi:
-                    t = (yk - lo) / (hi - lo)
-                    hat[k, j], hat[k, j + 1] = t, 1 - t
-                    break
-        w = np.zeros((Kp, nb))
-        w[:, bi["palm"]] = 1 - m
-        for j in range(4):
-            w[:, meta_ids[j]] = m * hat[:, j]
-        wts.append(w)
-    # Per-vertex weights for the palm: tube() takes per-ring weights, so add the rings
-    # as a custom tube with per-vertex weights.
+        rings.append(np.stack([x, yy, zz], 1))
+        wts.append(_palm_weights(x, xend, yy, fy, bi, B.nb))
+    # tube() takes per-ring weights; the palm's vary along each ring.
     _tube_vertex_weights(B, np.stack(rings), np.stack(wts), 0, cap0_len=4.0 * s, cap1_len=6.0 * s)
 
-    # --- fingers ----------------------------------------------------------------
-    Kf = 12
-    for fi, f in enumerate(FINGERS):
-        L = [s * l for l in shape.seg_len[fi]]
-        w0, t0 = s * shape.finger_wt[fi][0] / 2, s * shape.finger_wt[fi][1] / 2
-        mp = bones[bi[f"{f}_prox"]].origin
-        total = sum(L)
-        tip_cap = 0.9 * t0 * 0.8
-        u = np.concatenate([np.linspace(-1.2 * t0, 0, 3)[:-1],
-                            np.arange(0.0, total - tip_cap + 1e-6, 5.2 * s)])
-        if total - tip_cap - u[-1] > 1.5:
-            u = np.append(u, total - tip_cap)
-        taper = 1.0 - 0.22 * np.clip(u / total, 0, 1)
-        rings = []
-        for uu, tp in zip(u, taper):
-            c = mp + np.array([uu, 0.0, 0.0])
-            rings.append(_ring(c, np.array([0, 1.0, 0]), np.array([0, 0, 1.0]), w0 * tp, t0 * tp, Kf, palmar_flat=0.8))
-        bounds = np.array([0.0, L[0], L[0] + L[1]])
-        ids = [bi[f"{f}_meta"], bi[f"{f}_prox"], bi[f"{f}_mid"], bi[f"{f}_dist"]]
-        wts = _chain_weights(u, bounds, ids, [1.2 * t0, 1.0 * t0, 0.9 * t0], nb)
-        B.tube(np.stack(rings), wts, 2 + fi, cap0_len=1.0, cap1_len=tip_cap / 0.8)
 
-    # --- thumb ------------------------------------------------------------------
+def _add_finger(B: _Builder, shape: HandShape, bones, bi, fi: int, f: str):
+    s = shape.scale
+    Kf = 12
+    L = [s * length for length in shape.seg_len[fi]]
+    w0, t0 = s * shape.finger_wt[fi][0] / 2, s * shape.finger_wt[fi][1] / 2
+    mp = bones[bi[f"{f}_prox"]].origin
+    total = sum(L)
+    tip_cap = 0.9 * t0 * 0.8
+    u = np.concatenate([np.linspace(-1.2 * t0, 0, 3)[:-1],
+                        np.arange(0.0, total - tip_cap + 1e-6, 5.2 * s)])
+    if total - tip_cap - u[-1] > 1.5:
+        u = np.append(u, total - tip_cap)
+    taper = 1.0 - 0.22 * np.clip(u / total, 0, 1)
+    rings = []
+    for uu, tp in zip(u, taper):
+        c = mp + np.array([uu, 0.0, 0.0])
+        rings.append(_ring(c, np.array([0, 1.0, 0]), np.array([0, 0, 1.0]), w0 * tp, t0 * tp, Kf, palmar_flat=0.8))
+    bounds = np.array([0.0, L[0], L[0] + L[1]])
+    ids = [bi[f"{f}_meta"], bi[f"{f}_prox"], bi[f"{f}_mid"], bi[f"{f}_dist"]]
+    wts = _chain_weights(u, bounds, ids, [1.2 * t0, 1.0 * t0, 0.9 * t0], B.nb)
+    B.tube(np.stack(rings), wts, 2 + fi, cap0_len=1.0, cap1_len=tip_cap / 0.8)
+
+
+def _add_thumb(B: _Builder, shape: HandShape, bones, bi):
+    s = shape.scale
+    Kf = 12
     tb = [bones[bi[n]] for n in ("thumb_meta", "thumb_prox", "thumb_dist")]
     Rt = tb[0].frame
     cm = tb[0].origin
@@ -207,15 +222,13 @@ def build_mesh(shape: HandShape, bones: list[Bone]):
         rings.append(_ring(c, Rt[:, 1], Rt[:, 2], a0 * tp * 0.92, b0 * tp, Kf, palmar_flat=0.8))
     bounds = np.array([0.0, L[0], L[0] + L[1]])
     ids = [bi["palm"], bi["thumb_meta"], bi["thumb_prox"], bi["thumb_dist"]]
-    wts = _chain_weights(u, bounds, ids, [10.0 * s, 1.0 * b0, 0.9 * b0], nb)
+    wts = _chain_weights(u, bounds, ids, [10.0 * s, 1.0 * b0, 0.9 * b0], B.nb)
     B.tube(np.stack(rings), wts, 1, cap0_len=3.0, cap1_len=tip_cap / 0.8)
-    return B.result()
 
 
 def _tube_vertex_weights(B: _Builder, rings, wv, part_id, cap0_len, cap1_len):
     """Like ``_Builder.tube`` but with per-vertex weights ``wv`` (R, K, nb)."""
     R, K, _ = rings.shape
-    n0 = B.n
     B.tube(rings, np.zeros((R, B.nb)), part_id, cap0_len=cap0_len, cap1_len=cap1_len)
     w = B.weights[-1]
     n_cap0 = 3
@@ -225,4 +238,3 @@ def _tube_vertex_weights(B: _Builder, rings, wv, part_id, cap0_len, cap1_len):
     w[: len(rows) * K] = np.concatenate(rows)
     w[-2] = wv[0].mean(axis=0)
     w[-1] = wv[-1].mean(axis=0)
-    del n0

@@ -324,9 +324,7 @@ def dof_frames(model: HandModel, pose, kin: Kinematics | None = None):
     the wrist DOFs are the wrist origin and world x/y/z). Used by the literal torque.
     ``kin``: the pose's :func:`forward_kinematics`, when the caller has it."""
     pose = jnp.asarray(pose)
-    Rw = rotvec_to_matrix(pose[3:6])
     M = jnp.diag(model.mirror)
-    A = Rw @ M
     kin = forward_kinematics(model, pose) if kin is None else kin
     orig = [jnp.zeros(3)] * N_DOF
     axes = [jnp.zeros(3)] * N_DOF
