@@ -35,8 +35,7 @@ import numpy as np
 
 from jaxhand import sweep as sw
 from jaxhand.camera import rig
-from jaxhand.fit import LMSettings
-from jaxhand.fit.lm import make_coverage
+from jaxhand.fit import FINGER_DOFS, LMSettings, make_coverage, needs_coverage
 from jaxhand.hand import default_hand
 from jaxhand.sim import random_poses, render_silhouettes
 
@@ -51,12 +50,12 @@ def stages(model, cams, level, lm, frames, batches, rounds):
     comparison fair); compile seconds per program."""
     truth = random_poses(frames, seed=0, spread=0.5, model=model)
     starts = truth.copy()
-    starts[:, 6:] = 0.0
+    starts[:, list(FINGER_DOFS)] = 0.0
     render_silhouettes(model, truth[0], cams)  # compile
     t0 = time.perf_counter()
     masks = [render_silhouettes(model, p, cams) for p in truth]
     sim_ms = _ms(t0) / frames
-    need_cov = lm.objective == "full" and lm.w_cover > 0
+    need_cov = needs_coverage("lm", lm)
     t0 = time.perf_counter()
     covs = [make_coverage(m, cams) if need_cov else None for m in masks]
     cov_ms = _ms(t0) / frames
@@ -66,42 +65,48 @@ def stages(model, cams, level, lm, frames, batches, rounds):
     n_dev = len(jax.local_devices())
     batched = [B for B in batches if B > 1]
     chunks = {B: [list(range(i, i + B)) for i in range(0, frames - B + 1, B)] for B in batched}
+    timer = sw.CompileTimer()  # a registry of its own: every program's compile time is measured here
 
-    # compile every program once (a registry per program gives its compile time)
+    def carve(idx, mode, B=1):
+        return sw.carve_frames([masks[i] for i in idx], cams, level, center=cfg.center, size=cfg.size, timer=timer,
+                               views="4view", mode=mode, batch=B)
+
+    def fit(fields, idx, mode, B=1, devices=1):
+        return sw.fit_frames(ms, model, fields, list(range(len(idx))), [starts[i] for i in idx],
+                             [covs[i] for i in idx], mode=mode, batch=B, n_devices=devices, timer=timer, key=key)
+
+    # compile every program once
     comp = {}
-    warm = sw._Warm()
-    fl, _, _, _, tk, err = sw._carve_frames(masks[:1], cams, level, cfg, "loop", warm, "4view")
-    assert not err[0], err[0]
-    comp["carve+field (loop)"] = tk[0] / 1e3
-    r = sw._fit_frames(ms, model, fl, [0], starts[:1], covs[:1], "loop", 1, 1, warm, key)
-    comp["fit (loop)"] = r[0][10] / 1e3
+    one = carve([0], "loop")
+    assert not one.errors[0], one.errors[0]
+    comp["carve+field (loop)"] = one.t_compile_ms[0] / 1e3
+    comp["fit (loop)"] = fit(one.fields, [0], "loop")[0].t_compile_ms / 1e3
     for B in batched:
         c = chunks[B][0]
-        fb, _, _, _, tk, _ = sw._carve_frames([masks[i] for i in c], cams, level, cfg, "batch", warm, "4view", B)
-        comp[f"carve+field (batch {B})"] = tk[0] / 1e3
-        before = warm.total_ms
-        sw._fit_frames(ms, model, fb, list(range(B)), [starts[i] for i in c], [covs[i] for i in c], "vmap", B,
-                       n_dev, warm, key)
-        comp[f"fit (vmap {B})"] = (warm.total_ms - before) / 1e3
+        cb = carve(c, "batch", B)
+        comp[f"carve+field (batch {B})"] = cb.t_compile_ms[0] / 1e3
+        before = timer.total_ms
+        fit(cb.fields, c, "vmap", B, n_dev)
+        comp[f"fit (vmap {B})"] = (timer.total_ms - before) / 1e3
 
     t = {"loop": ([], [])} | {B: ([], []) for B in batched}
+    everything = list(range(frames))
     for _ in range(rounds):
         t0 = time.perf_counter()
-        fields, *_ = sw._carve_frames(masks, cams, level, cfg, "loop", warm, "4view")
+        fields = carve(everything, "loop").fields
         t["loop"][0].append(_ms(t0) / frames)
         t0 = time.perf_counter()
-        sw._fit_frames(ms, model, fields, list(range(frames)), list(starts), covs, "loop", 1, 1, warm, key)
+        fit(fields, everything, "loop")
         t["loop"][1].append(_ms(t0) / frames)
         for B in batched:
             n = sum(len(c) for c in chunks[B])
             tc = tf = 0.0
             for c in chunks[B]:
                 t0 = time.perf_counter()
-                fb, *_ = sw._carve_frames([masks[i] for i in c], cams, level, cfg, "batch", warm, "4view", B)
+                fb = carve(c, "batch", B).fields
                 tc += _ms(t0)
                 t0 = time.perf_counter()
-                sw._fit_frames(ms, model, fb, list(range(B)), [starts[i] for i in c], [covs[i] for i in c], "vmap",
-                               B, n_dev, warm, key)
+                fit(fb, c, "vmap", B, n_dev)
                 tf += _ms(t0)
             t[B][0].append(tc / n)
             t[B][1].append(tf / n)

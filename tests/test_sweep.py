@@ -227,8 +227,8 @@ def test_config_file_flags_and_errors(tmp_path):
     f.write_text(_toml(SMALL))
     cfg = sw.load_sweep_config(f)
     assert cfg == _cfg()
-    cfg2 = sw.load_sweep_config(f, sw._flag_sets(sw._parse(["--levels", "5,6,7", "--methods", "paper,lm-full",
-                                                             "--random", "3", "--batch", "8"])))
+    args = sw.parse_args(["--levels", "5,6,7", "--methods", "paper,lm-full", "--random", "3", "--batch", "8"])
+    cfg2 = sw.load_sweep_config(f, sw.flag_overrides(args))
     assert cfg2.levels == (5, 6, 7) and [m.name for m in cfg2.methods] == ["paper", "lm-full"]
     assert cfg2.methods[1].lm.objective == "full" and cfg2.methods[1].lm.max_steps == 30
     assert cfg2.n_poses == 5 and cfg2.run.batch == 8
