@@ -29,12 +29,9 @@ import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-import importlib  # noqa: E402
-
-# The module, not the function jaxhand.carve that the package re-exports under that name.
-C = importlib.import_module("jaxhand.carve")
-Fd = importlib.import_module("jaxhand.field")
-from jaxhand.camera import rig  # noqa: E402
+from jaxhand.camera import WORKSPACE_SIZE_MM, rig  # noqa: E402
+from jaxhand.carve import carve, carve_dense, carve_numpy  # noqa: E402
+from jaxhand.field import build_field  # noqa: E402
 
 TARGETS_MS = {7: 2.0, 8: 5.0}
 FIELD_TARGET_MS = {7: 10.0}
@@ -73,7 +70,7 @@ def _masks(poses, cams):
     return {p: sim.render_silhouettes(model, sim.named_pose(p), cams) for p in poses}
 
 
-def _open3d_carver(cams, level, size=512.0):
+def _open3d_carver(cams, level, size=WORKSPACE_SIZE_MM):
     try:
         import open3d as o3d
     except Exception:
@@ -123,21 +120,21 @@ def main(argv=None):
         o3d_run = _open3d_carver(cams, L)
         for i, (name, m) in enumerate(all_masks.items()):
             t0 = time.perf_counter()
-            vm = C.carve(m, cams, level=L)
+            vm = carve(m, cams, level=L)
             first = 1e3 * (time.perf_counter() - t0)
-            r = _time(lambda: C.carve(m, cams, level=L), a.repeat)
+            r = _time(lambda: carve(m, cams, level=L), a.repeat)
             rows["oct"].append(r)
             if i == 0:
                 compile_ms.append(first - r["median_ms"])
             occupied.append(vm.n_occupied)
-            rows["field"].append(_time(lambda: jax.block_until_ready(Fd.build_field(vm).sdf), max(10, a.repeat // 2)))
+            rows["field"].append(_time(lambda: jax.block_until_ready(build_field(vm).sdf), max(10, a.repeat // 2)))
             if L <= a.dense_max_level:
                 reps = a.repeat if L <= 7 else 3
-                d = C.carve_dense(m, cams, level=L)
-                rows["dense"].append(_time(lambda: jax.block_until_ready(C.carve_dense(m, cams, level=L)), reps))
+                d = carve_dense(m, cams, level=L)
+                rows["dense"].append(_time(lambda: jax.block_until_ready(carve_dense(m, cams, level=L)), reps))
                 equal.append(bool(np.array_equal(np.asarray(d), vm.occupancy())))
             if L <= a.numpy_max_level:
-                rows["numpy"].append(_time(lambda: C.carve_numpy(m, cams, level=L), max(3, a.repeat // 10), warmup=1))
+                rows["numpy"].append(_time(lambda: carve_numpy(m, cams, level=L), max(3, a.repeat // 10), warmup=1))
             if o3d_run is not None and L <= 7:
                 rows["o3d"].append(_time(lambda: o3d_run(m), 3, warmup=1))
 
@@ -149,7 +146,7 @@ def main(argv=None):
         o3d = f"{med('o3d'):10.1f}" if rows["o3d"] else f"{'n/a':>10}"
         ro3d = f"{med('o3d') / med('oct'):6.0f}" if rows["o3d"] else f"{'-':>6}"
         cpu = statistics.median(x["cpu_ms"] for x in rows["oct"])
-        print(f"{L:>5} {512 / 2 ** L:>4g}mm {int(statistics.median(occupied)):>9} {cell('oct')} {cpu:6.2f} "
+        print(f"{L:>5} {WORKSPACE_SIZE_MM / 2 ** L:>4g}mm {int(statistics.median(occupied)):>9} {cell('oct')} {cpu:6.2f} "
               f"{statistics.median(compile_ms):8.0f} {cell('dense')} {cell('numpy')} {o3d} {ratio('dense')} "
               f"{ratio('numpy')} {ro3d} {eq:>6} {med('field'):6.2f} ({mn('field'):4.2f})")
         summary.append((L, med("oct"), mn("oct"), med("field"), cpu))

@@ -39,7 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .carve import BLACK, GRAY, VoxelModel, _unpack, _CHILD_BITS
+from .carve import BLACK, GRAY, VoxelModel, CHILD_BITS as _CHILD_BITS, unpack_codes as _unpack
 from .errors import CarveError
 
 __all__ = ["Field", "build_field", "field_distance", "field_inside", "field_direction", "field_sample",

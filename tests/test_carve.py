@@ -274,7 +274,7 @@ def test_occupied_voxels_hit_every_mask():
         ijk = vm.indices()
         h = vm.voxel_size
         lo = np.asarray(vm.origin, np.float64) + ijk * h
-        corners = lo[:, None, :] + h * C._CHILD_BITS[None].astype(float)
+        corners = lo[:, None, :] + h * C.CHILD_BITS[None].astype(float)
         sat = C.summed_area_tables(masks)
         for v, cam in enumerate(cams):
             K, R, t = (np.asarray(a, np.float64) for a in (cam.K, cam.R, cam.t))
@@ -366,10 +366,10 @@ def test_malformed_inputs():
 
 def test_capacity_forms():
     assert C.default_capacity(7) == (1, 8, 64, 512, 512, 832, 3136)
-    assert C._resolve_capacity(64, 6, 512.0) == (1, 8, 64, 512, 512, 64)
-    assert C._resolve_capacity((1, 8, 64, 100, 200, 300), 6, 512.0) == (1, 8, 64, 100, 200, 300)
+    assert C.resolve_capacity(64, 6, 512.0) == (1, 8, 64, 512, 512, 64)
+    assert C.resolve_capacity((1, 8, 64, 100, 200, 300), 6, 512.0) == (1, 8, 64, 100, 200, 300)
     with pytest.raises(CarveError, match="root"):
-        C._resolve_capacity((2, 8, 64, 100, 200, 300), 6, 512.0)
+        C.resolve_capacity((2, 8, 64, 100, 200, 300), 6, 512.0)
 
 
 # --------------------------------------------------------------------------- compile once, batch
@@ -385,6 +385,8 @@ def test_carving_twice_compiles_once():
     C.carve(masks.astype(bool), cams, level=6)
     assert C.trace_count("carve") == n
     assert a.n_occupied != b.n_occupied
+    C.carve(masks, cams, level=6, capacity=4099)  # a new static configuration: one trace, counted
+    assert C.trace_count("carve") == n + 1
 
 
 def test_batch_equals_frames():

@@ -1,0 +1,144 @@
+"""The jitted octree carve: one XLA computation per static configuration (views, image
+size, level, capacities), from summed-area tables to a :class:`VoxelModel`.
+
+What it holds: :func:`carve_core` (the level loop: a batched head, then compaction of the
+GRAY octants into fixed-capacity lists and a chunked classification per level),
+:func:`core_function` (its jitted, optionally vmapped form, cached per configuration) and
+the XLA CPU options every carving core compiles with (:func:`jit_cpu`). What it does not
+hold: the octant test (:mod:`jaxhand.carve.octant`), input checks and the overflow report
+(:mod:`jaxhand.carve.checks`), or the dense reference's core (:mod:`jaxhand.carve.dense`).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .capacity import HEAD_LEVELS
+from .octant import classify_children, classify_level
+from .voxels import CHILD_BITS, GRAY, UNUSED, VoxelModel, pack_codes, unpack_codes
+
+__all__ = ["carve_core", "core_function", "jit_cpu", "CPU_OPTIONS"]
+
+
+@functools.lru_cache(maxsize=None)
+def _head_layout(s):
+    """All octants of levels ``0..s-1`` in Morton order (each level's list is its parents'
+    children in order): ``(coords (P, 3) int32, level (P,) int32, offsets)``."""
+    coords = [np.zeros((1, 3), np.int32)]
+    for _ in range(1, s):
+        coords.append((2 * coords[-1][:, None, :] + CHILD_BITS[None]).reshape(-1, 3))
+    lv = np.concatenate([np.full(len(c), i, np.int32) for i, c in enumerate(coords)])
+    offs = np.cumsum([0] + [len(c) for c in coords])
+    return np.concatenate(coords), lv, tuple(int(o) for o in offs)
+
+
+def _compact(gray, xyz, cap):
+    """Stable compaction of the GRAY children ``gray (8, P)`` of parents ``xyz (P, 3)`` into
+    ``cap`` packed codes (Morton order kept). Returns ``(codes (cap,), count)``; count is
+    the true number even when it exceeds ``cap`` (the rest are dropped and reported)."""
+    g = gray.astype(jnp.int32)
+    # Exclusive prefix over the 8 children, unrolled (an integer matmul is a slow loop here).
+    acc, rows = jnp.zeros_like(g[0]), []
+    for c in range(8):
+        rows.append(acc)
+        acc = acc + g[c]
+    per = acc
+    rank = jnp.stack(rows)
+    start = jnp.cumsum(per) - per
+    pos = jnp.where(gray, start[None, :] + rank, cap)
+    child = pack_codes(2 * xyz[None, :, :] + jnp.asarray(CHILD_BITS)[:, None, :])
+    codes = jnp.zeros((cap,), jnp.int32).at[pos.reshape(-1)].set(child.reshape(-1), mode="drop")
+    return codes, jnp.sum(per)
+
+
+def _carve_head(s, size, origin, cams, pads, sat_flat, H, W, pred):
+    """Levels ``1..s``: every octant of levels ``0..s-1`` is split in one batch. Because a
+    child's rectangle lies in its parent's, an octant below a WHITE (BLACK) one is WHITE
+    (BLACK) too, so keeping the children of GRAY octants only gives exactly the
+    level-by-level octree. Returns ``(parents, colours, last level's octants (8**(s-1), 3))``."""
+    hxyz, hlv, offs = _head_layout(s)
+    # Padded to a power of two: XLA CPU recovers multi-indices by division, cheap then.
+    npad = 1 << int(math.ceil(math.log2(len(hxyz))))
+    pxyz = np.concatenate([hxyz, np.zeros((npad - len(hxyz), 3), np.int32)])
+    plv = np.concatenate([hlv, np.zeros(npad - len(hlv), np.int32)])
+    h = jnp.asarray(size / 2.0 ** (plv + 1), jnp.float32)
+    col = classify_children(jnp.asarray(pxyz), h, origin, cams, pads[jnp.asarray(plv) + 1].T, sat_flat, H, W, pred)
+    out_par, out_col = [], []
+    parent_gray = jnp.ones((1,), bool)
+    for lv in range(1, s + 1):
+        c = jnp.where(parent_gray[None, :], col[:, offs[lv - 1]:offs[lv]], jnp.int8(UNUSED))  # (8, 8**(lv-1))
+        out_par.append(jnp.asarray(pack_codes(hxyz[offs[lv - 1]:offs[lv]])))
+        out_col.append(c)
+        parent_gray = (c == GRAY).T.reshape(-1)  # level-lv octants in Morton order
+    return out_par, out_col, jnp.asarray(hxyz[offs[s - 1]:offs[s]])
+
+
+def carve_core(sat, K, dist, R, t, origin, pads, *, size, level, capacity, H, W, head, distorted):
+    """The octree of one frame: ``sat (N, H + 1, W + 1)`` int32 summed-area tables, the
+    stacked cameras ``K, dist, R, t`` (float32, leading view axis), ``origin (3,)`` float32
+    (mm), ``pads (level + 1, N)`` px; static: the workspace edge ``size`` (mm), ``level``,
+    the GRAY ``capacity`` per level, the image size, the ``head`` levels carved in one
+    batch, and whether any camera is ``distorted``. Returns ``(VoxelModel, ngray (level,))``,
+    ``ngray`` the true GRAY count of each compacted level (the overflow check reads it)."""
+    cams = (K, dist if distorted else None, R, t)
+    sat_flat = sat.reshape(-1)
+    pred = origin[0] == origin[0]  # true at run time (origin is finite), unknown to XLA
+    ngray = [jnp.int32(0)] * level
+    s = min(head, level)
+    out_par, out_col, xyz = _carve_head(s, size, origin, cams, pads, sat_flat, H, W, pred)
+    gray = out_col[-1] == GRAY
+    for lv in range(s + 1, level + 1):
+        parents, n_par = _compact(gray, xyz, capacity[lv - 1])
+        ngray[lv - 1] = n_par
+        n_par = jnp.minimum(n_par, capacity[lv - 1])
+        colour = classify_level(parents, n_par, size / 2 ** lv, origin, cams, pads[lv][:, None],
+                                sat_flat, H, W, pred)
+        out_par.append(parents)
+        out_col.append(colour)
+        gray, xyz = colour == GRAY, unpack_codes(parents)
+    vm = VoxelModel(tuple(out_par), tuple(out_col), origin, size=size, level=level, capacity=tuple(capacity))
+    return vm, jnp.stack(ngray).astype(jnp.int32)
+
+
+CPU_OPTIONS = {"xla_cpu_use_fusion_emitters": False, "xla_cpu_enable_fast_min_max": True,
+               "xla_cpu_prefer_vector_width": 512}
+"""XLA CPU options for the carving cores (measured on the 2-core target: level 8 carve 5.4 ->
+3.5 ms): the classic loop emitters vectorise the corner-grid windows better than the new
+fusion emitters here; min/max need no NaN propagation (every value is finite); 512-bit
+vectors."""
+
+
+@functools.lru_cache(maxsize=1)
+def _compiler_options() -> dict | None:
+    """The CPU options when this jaxlib accepts them (checked once on a tiny function)."""
+    if jax.default_backend() != "cpu":
+        return None
+    try:
+        jax.jit(lambda x: jnp.minimum(x, 1.0), compiler_options=CPU_OPTIONS)(jnp.zeros(8)).block_until_ready()
+        return dict(CPU_OPTIONS)
+    except Exception:  # an unknown option on another jaxlib: plain compilation
+        return None
+
+
+def jit_cpu(f):
+    """``jax.jit(f)`` with :data:`CPU_OPTIONS` where the backend is the CPU and this jaxlib
+    accepts them. The octree and the dense reference both compile through it, so that the
+    two round identically."""
+    opts = _compiler_options()
+    return jax.jit(f, compiler_options=opts) if opts else jax.jit(f)
+
+
+@functools.lru_cache(maxsize=64)
+def core_function(size, level, capacity, H, W, batched, distorted):
+    """The jitted :func:`carve_core` for one static configuration (cached); ``batched``
+    maps it over a leading frame axis of the tables (cameras and workspace shared)."""
+    f = functools.partial(carve_core, size=size, level=level, capacity=capacity, H=H, W=W, head=HEAD_LEVELS,
+                          distorted=distorted)
+    if batched:
+        f = jax.vmap(f, in_axes=(0, None, None, None, None, None, None))
+    return jit_cpu(f)

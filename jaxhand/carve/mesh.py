@@ -1,0 +1,69 @@
+"""Meshes of a dense occupancy grid: the watertight surface of the occupied voxels' exposed
+faces, or marching cubes (scikit-image, optional).
+
+What it holds: :func:`occupancy_mesh` (what :meth:`jaxhand.carve.VoxelModel.to_trimesh`
+calls). What it does not hold: the octree or how occupancy is computed
+(:mod:`jaxhand.carve.voxels`), or writing files (the CLI, :mod:`jaxhand.carve.cli`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import trimesh
+
+from ..errors import CarveError
+
+__all__ = ["occupancy_mesh"]
+
+
+def occupancy_mesh(occ: np.ndarray, origin, h: float, method: str = "boxes") -> trimesh.Trimesh:
+    """A ``trimesh.Trimesh`` in world mm of ``occ`` (bool ``(I, J, K)``, voxel ``[i, j, k]``
+    spanning ``origin + h * [i, j, k]`` to ``+ h``): ``"boxes"`` (the exposed faces of the
+    occupied voxels, watertight, outward-facing) or ``"marching_cubes"`` (needs
+    scikit-image). An empty grid gives an empty mesh."""
+    o = np.asarray(origin, np.float64)
+    if not occ.any():
+        return trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), np.int64))
+    if method == "marching_cubes":
+        try:
+            from skimage.measure import marching_cubes  # optional: only this method needs it
+        except ImportError:
+            raise CarveError("to_trimesh(method='marching_cubes') needs scikit-image; "
+                             "use method='boxes'") from None
+        verts, faces, _, _ = marching_cubes(np.pad(occ, 1).astype(np.float32), 0.5)
+        return trimesh.Trimesh(o + (verts - 0.5) * h, faces[:, ::-1])
+    if method != "boxes":
+        raise CarveError(f"to_trimesh: unknown method {method!r}; use 'boxes' or 'marching_cubes'")
+    return _box_mesh(occ, o, h)
+
+
+def _box_mesh(occ, origin, h):
+    p = np.pad(occ, 1)
+    quads = []
+    # For each axis and side: faces between an occupied cell and an empty neighbour.
+    for ax in range(3):
+        for side in (0, 1):
+            nb = np.roll(p, -1 if side else 1, axis=ax)
+            cells = np.argwhere(p & ~nb) - 1  # back to unpadded indices
+            if not len(cells):
+                continue
+            u, w = [a for a in range(3) if a != ax]
+            base = cells.astype(np.float64)
+            base[:, ax] += side
+            c = np.repeat(base[:, None, :], 4, axis=1)
+            c[:, 1, u] += 1
+            c[:, 2, u] += 1
+            c[:, 2, w] += 1
+            c[:, 3, w] += 1
+            # Orient outward: the (u, w) winding is right-handed about +ax when side == 1.
+            sign = (1 if side else -1) * (1 if (w - u) % 3 == 1 else -1)
+            if sign < 0:
+                c = c[:, ::-1]
+            quads.append(c)
+    q = np.concatenate(quads)
+    verts = origin + q.reshape(-1, 3) * h
+    idx = np.arange(len(q) * 4).reshape(-1, 4)
+    faces = np.concatenate([idx[:, [0, 1, 2]], idx[:, [0, 2, 3]]])
+    mesh = trimesh.Trimesh(verts, faces, process=False)
+    mesh.merge_vertices()
+    return mesh
