@@ -20,9 +20,11 @@ import numpy as np
 from jaxhand import rig
 from jaxhand.carve import carve
 from jaxhand.field import build_field
-from jaxhand.fit import FitSettings, LMSettings, PaperSettings, fit_frame, pose_errors
-from jaxhand.fit.lm import _Args, make_coverage, residuals
-from jaxhand.fit.common import free_dofs
+from jaxhand.files import write_json_atomic
+from jaxhand.fit import FitSettings, LMSettings, PaperSettings, fit_frame, make_coverage, pose_errors
+from jaxhand.fit.lm import solve
+from jaxhand.fit.pose import FINGER_SLICE, free_dofs
+from jaxhand.fit.objective import residual_args, residuals
 from jaxhand.hand import DOF_INDEX, default_hand
 from jaxhand.sim import base_pose, named_pose, random_poses, render_silhouettes
 
@@ -110,12 +112,9 @@ def scipy_peer(model, cams, level, n, seed=0, steps=30):
     (objective 'full' with one start, the same static assignment rule), same starts."""
     from scipy.optimize import least_squares
 
-    from jaxhand.fit.lm import _solve
-
     P = random_poses(n, seed=seed + 1, spread=0.5)
     s = LMSettings(starts=(0.0,), max_steps=steps)
     free = free_dofs(True)
-    w = jnp.array([s.w_out, s.w_limit, s.w_cover, s.w_prior, s.w_couple, s.w_extend], jnp.float32)
     print(f"\n== lm (optimistix, jitted scan, one start, {steps} steps) vs scipy.optimize.least_squares ('lm'), "
           f"same residuals, level {level} ==")
     rows = []
@@ -125,13 +124,12 @@ def scipy_peer(model, cams, level, n, seed=0, steps=30):
         field = build_field(vm)
         cov = make_coverage(masks, cams)
         p0 = jnp.asarray(base_pose())
-        args = _Args(model, field, p0, p0, cov, w,
-                     jnp.float32(s.cover_cap_mm))
+        args = residual_args(model, field, p0, p0, cov, s)
         kw = dict(free=free, objective="full", forearm=s.forearm, out_rows=s.out_rows)
         res_fn = jax.jit(lambda x: residuals(x, args, **kw))
         jac_fn = jax.jit(jax.jacfwd(lambda x: residuals(x, args, **kw)))
-        ox = jax.jit(lambda p: _solve(model, field, p, p, cov, s, s.max_steps)[0])
-        x0 = np.asarray(p0[6:], np.float64)
+        ox = jax.jit(lambda p: solve(model, field, p, p, cov, s, s.max_steps)[0])
+        x0 = np.asarray(p0[FINGER_SLICE], np.float64)
         res_fn(jnp.asarray(x0, jnp.float32)); jac_fn(jnp.asarray(x0, jnp.float32)); ox(p0).block_until_ready()
         t0 = time.perf_counter()
         po = ox(p0).block_until_ready()
@@ -141,10 +139,10 @@ def scipy_peer(model, cams, level, n, seed=0, steps=30):
                            jac=lambda x: np.asarray(jac_fn(jnp.asarray(x, jnp.float32)), np.float64),
                            method="lm", max_nfev=200)
         t_sp = (time.perf_counter() - t0) * 1000
-        c_ox = 0.5 * float(jnp.sum(res_fn(po[6:]) ** 2))
+        c_ox = 0.5 * float(jnp.sum(res_fn(po[FINGER_SLICE]) ** 2))
         c_sp = 0.5 * float(np.sum(sp.fun ** 2))
         e_ox = float(pose_errors(np.asarray(po), truth)["mean_deg"])
-        ps = np.asarray(p0).copy(); ps[6:] = sp.x
+        ps = np.asarray(p0).copy(); ps[FINGER_SLICE] = sp.x
         e_sp = float(pose_errors(ps, truth)["mean_deg"])
         rows.append((t_ox, t_sp, c_ox, c_sp, e_ox, e_sp, sp.nfev))
         print(f"pose {k}: optimistix {t_ox:7.1f} ms cost {c_ox:8.1f} err {e_ox:5.2f} deg | "
@@ -180,7 +178,6 @@ def main():
                      **{k: FitSettings(level=levels[0], lm=v) for k, v in SEARCHES.items()}})
     out["scipy_peer"] = scipy_peer(model, cams, levels[0], a.peer_n, steps=a.peer_steps)
     if a.out:
-        from jaxhand.io import write_json_atomic
         write_json_atomic(a.out, json.loads(json.dumps(out, default=float)))
 
 

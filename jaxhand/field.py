@@ -43,7 +43,7 @@ from .carve import BLACK, GRAY, VoxelModel, CHILD_BITS as _CHILD_BITS, unpack_co
 from .errors import CarveError
 
 __all__ = ["Field", "build_field", "field_distance", "field_inside", "field_direction", "field_sample",
-           "default_crop"]
+           "field_value_and_grad", "default_crop"]
 
 _BIG = 30000  # "no site within the window" in the int16 squared distances
 
@@ -299,9 +299,13 @@ def _check_field(field, pts, what):
     return pts
 
 
-def _trilinear(field, pts):
-    """Trilinear ``sdf`` at ``pts (..., 3)`` and its gradient (mm/mm) ``(..., 3)``; outside
-    the crop the coordinates are clamped to its border cells (gradient 0 across)."""
+def field_value_and_grad(field: Field, pts):
+    """The signed distance (mm) at points ``(..., 3)`` (trilinear in the cell-centre values,
+    negative inside; not clamped at 0 as :func:`field_distance` is) and its analytic
+    gradient (mm/mm) ``(..., 3)``, in one pass of 8 look-ups a point. Outside the crop the
+    coordinates are clamped to its border cells (gradient 0 across). Not jitted and not
+    checked (inlined by the caller's ``jit``: the ``lm`` residuals' explicit Jacobian
+    uses it); the gradient equals ``jax.grad`` of ``field_distance(..., signed=True)``."""
     C = field.crop
     q = (pts - field.origin) / field.cell - 0.5  # cell-centre coordinates
     qc = jnp.clip(q, 0.0, C - 1.0)
@@ -350,7 +354,7 @@ def _direction(field, pts, grad, inside):
 
 @functools.partial(jax.jit, static_argnames=("signed",))
 def _distance_jit(field, pts, signed):
-    val, _ = _trilinear(field, pts)
+    val, _ = field_value_and_grad(field, pts)
     return val if signed else jnp.maximum(val, 0.0)
 
 
@@ -361,13 +365,13 @@ def _inside_jit(field, pts):
 
 @jax.jit
 def _direction_jit(field, pts):
-    _, grad = _trilinear(field, pts)
+    _, grad = field_value_and_grad(field, pts)
     return _direction(field, pts, grad, _inside(field, pts))
 
 
 @functools.partial(jax.jit, static_argnames=("signed",))
 def _sample_jit(field, pts, signed):
-    val, grad = _trilinear(field, pts)
+    val, grad = field_value_and_grad(field, pts)
     inside = _inside(field, pts)
     return (val if signed else jnp.maximum(val, 0.0)), _direction(field, pts, grad, inside), inside
 

@@ -109,7 +109,7 @@ def test_gradient_matches_finite_differences(field7):
                    / (2 * eps) for e in np.eye(3, dtype=np.float32)], -1)
     np.testing.assert_allclose(np.asarray(g), fd, atol=2e-3)
     # the analytic gradient used for directions is that of the signed distance
-    _, grad = Fd._trilinear(f, pts)
+    _, grad = Fd.field_value_and_grad(f, pts)
     gs = jax.vmap(jax.grad(lambda p: Fd.field_distance(f, p, signed=True)))(pts)
     np.testing.assert_allclose(np.asarray(grad), np.asarray(gs), atol=1e-4)
     # jacfwd agrees with grad

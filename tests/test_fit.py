@@ -155,13 +155,15 @@ def test_objectives_both_run(hand, field7, scene, cams4):
 
 
 def test_paper_fit_compiles_once(hand, field7):
-    from jaxhand.fit import paper as paper_mod
+    from jaxhand.tracing import trace_count
     _, F = field7
     s = PaperSettings()
+    before = trace_count("paper_core")
     fit_paper(hand, F, base_pose(), s)
-    n = paper_mod._paper_core._cache_size()
+    n = trace_count("paper_core")
+    assert n <= before + 1
     fit_paper(hand, F, base_pose() + 0.01, s)
-    assert paper_mod._paper_core._cache_size() == n
+    assert trace_count("paper_core") == n
 
 
 def test_bad_inputs(hand, cams4, scene, field7):
@@ -221,14 +223,14 @@ def test_explicit_jacobian_equals_autodiff(hand, field7, scene, cams4):
     rows) equals forward-mode autodiff of the residuals."""
     from jaxhand.fit.common import free_dofs, outside_distance
     from jaxhand.hand import skin
-    from jaxhand.fit.lm import _Args, residuals, residuals_and_jacobian
+    from jaxhand.fit.objective import ResidualArgs, Weights, residuals, residuals_and_jacobian
     _, F = field7
     cov = make_coverage(scene[1], cams4)
     rng = np.random.default_rng(3)
     p = jnp.asarray(base_pose()).at[6:].add(jnp.asarray(rng.normal(0, 0.3, 25), jnp.float32))
     p = p.at[0:3].add(jnp.array([4.0, -3.0, 2.0])).at[3:6].add(jnp.array([0.05, -0.1, 0.08]))
-    w = jnp.array([1.0, 3.0, 0.3, 0.05, 0.3, 0.2], jnp.float32)
-    args = _Args(hand, F, p, jnp.asarray(base_pose()), cov, w, jnp.float32(12.0))
+    w = Weights(out=1.0, limit=3.0, cover=0.3, prior=0.05, couple=0.3, extend=0.2)
+    args = ResidualArgs(hand, F, p, jnp.asarray(base_pose()), cov, w, jnp.float32(12.0))
     n_out = int(jnp.sum(outside_distance(F, skin(hand, p)) > 0))
     assert n_out > 256  # so the truncated outside group (out_rows=256) drops rows
     for free, forearm, out_rows in ((free_dofs(True), False, 0), (free_dofs(True), True, 256),

@@ -18,6 +18,7 @@ from jaxhand.field import build_field
 from jaxhand.fit import (BatchFitResult, FitSettings, LMSettings, PaperSettings, fit_batch, fit_lm, fit_paper,
                          make_coverage)
 from jaxhand.fit import batch as fb
+from jaxhand.tracing import trace_count
 from jaxhand.sim import base_pose, named_pose, render_silhouettes
 
 LEVEL = 8
@@ -63,16 +64,16 @@ def _check_same(batch: BatchFitResult, ref, atol=1e-4, inside_atol=1e-6):
 def test_vmap_paper_equals_per_frame_and_compiles_once(hand, frames):
     _, fields, _, starts = frames
     ref = _per_frame(hand, frames, FitSettings(method="paper", level=LEVEL))
-    before = fb._TRACES["paper"]
+    before = trace_count("vmapped_core")
     # Padded to 3 (a copy of the last frame), the padding removed from the result.
     out = fit_batch(hand, fields, starts, None, PaperSettings(), mode="vmap", devices=1, pad_to=3)
     assert out.mode == "vmap" and out.batch_size == 3 and out.n_devices == 1 and out.method == "paper"
     assert out.pose.shape == (2, 31) and out.trace_pose.shape == (2, 41, 31)
     _check_same(out, ref)
-    traced = fb._TRACES["paper"]
+    traced = trace_count("vmapped_core")
     assert traced == before + 1
     again = fit_batch(hand, fields[::-1], starts[::-1].copy(), None, PaperSettings(), mode="vmap", devices=1, pad_to=3)
-    assert fb._TRACES["paper"] == traced  # same shapes: no new trace
+    assert trace_count("vmapped_core") == traced  # same shapes: no new trace
     np.testing.assert_allclose(np.asarray(again.pose[1]), np.asarray(out.pose[0]), atol=1e-5)  # frames swapped
 
 
@@ -106,7 +107,7 @@ def test_loop_on_a_stacked_field_equals_per_frame(hand, frames):
     _, fields, covs, starts = frames
     s = LMSettings(objective="paper")
     ref = _per_frame(hand, frames, FitSettings(method="lm", level=LEVEL, lm=s))
-    stacked = fb._stack(fields)  # as build_field of a carve_batch model
+    stacked = fb.stack_frames(fields)  # as build_field of a carve_batch model
     out = fit_batch(hand, stacked, starts, None, s, mode="loop")
     assert out.mode == "loop" and out.batch_size == 1 and out.n_devices == 1
     _check_same(out, ref)

@@ -5,27 +5,53 @@ Examples::
     python -m jaxhand.fit --method lm                      # default scene, paper rig & pose
     python -m jaxhand.fit --method paper --level 8
     python -m jaxhand.fit --capture out/sim --out out/fit --save-mesh --overlay
+
+(The command line only: flags to settings, the data source, the per-frame, tracking and
+shape-calibration runs, and the result files. The fitting itself is
+:func:`jaxhand.fit.fit_frame`, :func:`jaxhand.fit.track.track` and
+:func:`jaxhand.fit.shape.calibrate_shape`.)
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import math
+import json
 import sys
 import time
 from pathlib import Path
+from typing import Callable, NamedTuple
 
+import jax.numpy as jnp
 import numpy as np
+from tqdm import tqdm
 
+from ..capture import read_capture
+from ..carve import carve
+from ..config import load_config
 from ..errors import JaxhandError
+from ..field import build_field
+from ..files import write_json_atomic
+from ..hand import DOF_NAMES, TIP_NAMES, default_hand, export_mesh, fingertips, joint_positions
+from ..hand.profile import load_profile, save_profile
+from ..sim import base_pose, default_scene, named_pose, render_silhouettes
+from ..truth import pose_from_dict, pose_to_dict
+from ..viz import save_overlay
+from .api import fit_frame
+from .coverage import make_coverage
+from .init import init_from_voxels
+from .pose import FINGER_DOFS
+from .result import pose_errors
+from .settings import METHODS, OBJECTIVES, SEGMENT_MODES, TrackSettings
+from .shape import ShapeSettings, calibrate_shape, describe
+from .track import track
 
 
 def _parse(argv):
     ap = argparse.ArgumentParser(prog="python -m jaxhand.fit", description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--method", choices=("paper", "lm"), default=None, help="fitting method (default: config, lm)")
-    ap.add_argument("--objective", choices=("paper", "full"), default=None,
+    ap.add_argument("--method", choices=METHODS, default=None, help="fitting method (default: config, lm)")
+    ap.add_argument("--objective", choices=OBJECTIVES, default=None,
                     help="lm residuals: 'paper' (outside penalty only) or 'full' (default)")
     ap.add_argument("--level", type=int, default=None, help="octree level (default 7: 4 mm voxels)")
     ap.add_argument("--field-level", type=int, default=None,
@@ -50,7 +76,7 @@ def _parse(argv):
     ap.add_argument("--calibrate-shape", action="store_true",
                     help="estimate the hand's dimensions from the frames (an open hand) jointly with their poses "
                     "and write <out>/hand_profile.json (see jaxhand.fit.shape)")
-    ap.add_argument("--segments", choices=("digit", "phalanx"), default="digit",
+    ap.add_argument("--segments", choices=SEGMENT_MODES, default="digit",
                     help="--calibrate-shape: one length per digit (open hands) or per bone (bent fingers too)")
     ap.add_argument("--quiet", action="store_true")
     return ap.parse_args(argv)
@@ -69,6 +95,21 @@ def _frames(names, spec):
     return want
 
 
+class _Job(NamedTuple):
+    """What a run works on: the hand, the cameras, the frame names, ``load(frame) ->
+    (masks, truth or None, silhouettes ms)``, the start pose (``None``: per frame), the
+    settings, the output folder and whether the hand base is known (the wrist frozen)."""
+
+    model: object
+    cams: list
+    frames: list
+    load: Callable
+    init: object
+    fs: object
+    out: Path
+    known_base: bool
+
+
 def main(argv=None) -> int:
     args = _parse(argv)
     try:
@@ -79,14 +120,31 @@ def main(argv=None) -> int:
 
 
 def _run(args) -> int:
-    from .. import io as jio
-    from ..config import load_config
-    from ..hand import DOF_NAMES, TIP_NAMES, default_hand, fingertips, joint_positions
-    from .api import fit_frame
-    from .common import pose_errors
-
     cfg = load_config(args.config)
-    fs = cfg.fit
+    fs = _fit_settings(args, cfg.fit)
+    model = load_profile(args.hand).model() if args.hand else default_hand()
+    out = Path(args.out)
+    if args.capture:
+        model, cams, frames, load, known_base, source, fs = _capture_source(args, model, fs)
+    else:
+        model, cams, frames, load, known_base, source = _scene_source(args, cfg)
+    init = _read_init(args.init)
+    fs = dataclasses.replace(fs, paper=dataclasses.replace(fs.paper, freeze_wrist=known_base),
+                             lm=dataclasses.replace(fs.lm, freeze_wrist=known_base))
+    if not args.quiet:
+        print(f"jaxhand.fit: {source}; method {fs.method}"
+              f"{' (' + fs.lm.objective + ' objective)' if fs.method == 'lm' else ''}, level {fs.level} "
+              f"({fs.size / 2 ** fs.level:g} mm voxels), {len(cams)} views, {len(frames)} frame(s)")
+    job = _Job(model, cams, frames, load, init, fs, out, known_base)
+    if args.calibrate_shape:
+        return _run_calibrate(args, job)
+    if args.track:
+        return _run_track(args, job)
+    return _run_frames(args, job)
+
+
+def _fit_settings(args, fs):
+    """The config's fit settings with the command line's overrides."""
     if args.method:
         fs = dataclasses.replace(fs, method=args.method)
     if args.level:
@@ -98,83 +156,70 @@ def _run(args) -> int:
     if args.iterations:
         fs = dataclasses.replace(fs, paper=dataclasses.replace(fs.paper, max_iter=args.iterations),
                                  lm=dataclasses.replace(fs.lm, max_steps=args.iterations))
-    model = default_hand()
-    if args.hand:
-        from ..hand.profile import load_profile
-        model = load_profile(args.hand).model()
-    out = Path(args.out)
+    return fs
 
-    # ---- the data: a capture, or the built-in scene rendered in memory
-    if args.capture:
-        cap = jio.read_capture(args.capture)
-        cams = cap.cameras
-        frames = _frames(cap.frames, args.frames)
-        if cap.workspace:
-            fs = dataclasses.replace(fs, center=tuple(cap.workspace.get("center", fs.center)),
-                                     size=float(cap.workspace.get("size", fs.size)))
 
-        def load(fr):
-            t0 = time.perf_counter()
-            m = cap.masks(fr)
-            t = cap.truth_pose(fr) if cap.truth is not None else None
-            return m, t, (time.perf_counter() - t0) * 1000.0
-        known_base = args.init is not None and not args.free_wrist
-        source = f"capture {args.capture}"
-    else:
-        from ..sim import default_scene, render_silhouettes
-        model, cams, truth = default_scene(cfg.scene_rig)
-        if cfg.scene_pose != "paper-mp10":
-            from ..sim import named_pose
-            truth = named_pose(cfg.scene_pose)
-        frames = ["default"]
+def _capture_source(args, model, fs):
+    """A capture folder: its cameras, frames, loader and workspace."""
+    cap = read_capture(args.capture)
+    frames = _frames(cap.frames, args.frames)
+    if cap.workspace:
+        fs = dataclasses.replace(fs, center=tuple(cap.workspace.get("center", fs.center)),
+                                 size=float(cap.workspace.get("size", fs.size)))
 
-        render_silhouettes(model, truth, cams)  # compile the renderer's skinning once
+    def load(fr):
+        t0 = time.perf_counter()
+        m = cap.masks(fr)
+        t = cap.truth_pose(fr) if cap.truth is not None else None
+        return m, t, (time.perf_counter() - t0) * 1000.0
 
-        def load(fr):
-            t0 = time.perf_counter()
-            m = render_silhouettes(model, truth, cams)  # the "silhouettes" stage: the simulator
-            return m, truth, (time.perf_counter() - t0) * 1000.0
-        known_base = not args.free_wrist
-        source = f"built-in scene (pose {cfg.scene_pose}, rig {cfg.scene_rig})"
+    known_base = args.init is not None and not args.free_wrist
+    return model, cap.cameras, frames, load, known_base, f"capture {args.capture}", fs
 
-    init = None
-    if args.init:
-        import json
-        try:
-            doc = json.loads(Path(args.init).read_text())
-        except (OSError, ValueError) as e:
-            raise JaxhandError(f"--init {args.init}: cannot read pose JSON: {e}") from None
-        init = jio.pose_from_dict(doc.get("pose", doc))
 
-    fs = dataclasses.replace(fs, paper=dataclasses.replace(fs.paper, freeze_wrist=known_base),
-                             lm=dataclasses.replace(fs.lm, freeze_wrist=known_base))
-    if not args.quiet:
-        print(f"jaxhand.fit: {source}; method {fs.method}"
-              f"{' (' + fs.lm.objective + ' objective)' if fs.method == 'lm' else ''}, level {fs.level} "
-              f"({fs.size / 2 ** fs.level:g} mm voxels), {len(cams)} views, {len(frames)} frame(s)")
+def _scene_source(args, cfg):
+    """The built-in scene, rendered in memory (the "silhouettes" stage: the simulator)."""
+    model, cams, truth = default_scene(cfg.scene_rig)
+    if cfg.scene_pose != "paper-mp10":
+        truth = named_pose(cfg.scene_pose)
+    render_silhouettes(model, truth, cams)  # compile the renderer's skinning once
 
-    if args.calibrate_shape:
-        return _run_calibrate(args, model, cams, frames, load, init, fs, out, known_base)
-    if args.track:
-        return _run_track(args, model, cams, frames, load, init, fs, out, known_base)
+    def load(fr):
+        t0 = time.perf_counter()
+        m = render_silhouettes(model, truth, cams)
+        return m, truth, (time.perf_counter() - t0) * 1000.0
 
-    bar = None
-    if len(frames) > 3 and not args.quiet:
-        from tqdm import tqdm
-        bar = tqdm(total=len(frames), unit="frame")
+    source = f"built-in scene (pose {cfg.scene_pose}, rig {cfg.scene_rig})"
+    return model, cams, ["default"], load, not args.free_wrist, source
+
+
+def _read_init(path):
+    """The ``--init`` pose (31,) or ``None``."""
+    if not path:
+        return None
+    try:
+        doc = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as e:
+        raise JaxhandError(f"--init {path}: cannot read pose JSON: {e}") from None
+    return pose_from_dict(doc.get("pose", doc))
+
+
+def _start_pose(args, job: _Job, masks):
+    """A frame's start: ``--init``, else the scene's known base, else from the voxels."""
+    if job.init is not None:
+        return job.init
+    if not args.capture:
+        return base_pose()
+    return _init_capture(job.model, masks, job.cams, job.fs)
+
+
+def _run_frames(args, job: _Job) -> int:
+    model, cams, fs, out = job.model, job.cams, job.fs, job.out
+    bar = tqdm(total=len(job.frames), unit="frame") if len(job.frames) > 3 and not args.quiet else None
     rows = []
-    prev = None
-    for fr in frames:
-        masks, truth, t_sil = load(fr)
-        if init is not None:
-            start = init
-        elif not args.capture:
-            from ..sim import base_pose
-            start = base_pose()
-        else:
-            start = None
-        if start is None:
-            start = _init_capture(model, masks, cams, fs)
+    for fr in job.frames:
+        masks, truth, t_sil = job.load(fr)
+        start = _start_pose(args, job, masks)
         if not rows:
             # Warm-up: the first call compiles; report steady-state times, compile apart.
             t0 = time.perf_counter()
@@ -182,12 +227,10 @@ def _run(args) -> int:
             compile_s = time.perf_counter() - t0
         res, vm = fit_frame(masks, cams, start, fs, model=model, time_silhouettes_ms=t_sil)
         doc = _result_doc(model, res, truth, fr, fs)
-        jio.write_json_atomic(out / f"{fr}.json", doc)
+        write_json_atomic(out / f"{fr}.json", doc)
         if args.save_mesh:
-            from ..hand import export_mesh
             export_mesh(model, np.asarray(res.pose), out / f"{fr}.ply")
         if args.overlay:
-            from ..viz import save_overlay
             save_overlay(out / f"{fr}_overlay.png", model, np.asarray(res.pose), masks, cams)
         rows.append(doc)
         if bar is not None:
@@ -205,28 +248,20 @@ def _run(args) -> int:
     return 0 if all(d["ok"] for d in rows) else 1
 
 
-def _run_track(args, model, cams, frames, load, init, fs, out, known_base) -> int:
-    from .. import io as jio
-    from .track import TrackSettings, track
-
+def _run_track(args, job: _Job) -> int:
+    model, fs, frames = job.model, job.fs, job.frames
     truths = {}
 
     def gen():
         for fr in frames:
-            m, t, t_sil = load(fr)
+            m, t, t_sil = job.load(fr)
             truths[fr] = t
             yield fr, m, t_sil
 
+    init = job.init
     if init is None:
-        if args.capture:
-            init = _init_capture(model, load(frames[0])[0], cams, fs)
-        else:
-            from ..sim import base_pose
-            init = base_pose()
-    bar = None
-    if not args.quiet:
-        from tqdm import tqdm
-        bar = tqdm(total=len(frames), unit="frame")
+        init = _start_pose(args, job, job.load(frames[0])[0] if args.capture else None)
+    bar = None if args.quiet else tqdm(total=len(frames), unit="frame")
     stamps = []
 
     def on_frame(f):
@@ -236,7 +271,7 @@ def _run_track(args, model, cams, frames, load, init, fs, out, known_base) -> in
 
     # As for single frames: the wrist is fitted unless --init gives a known base (and no
     # --free-wrist); a hand that moves needs --free-wrist.
-    results = track(gen(), cams, init, fs, TrackSettings(smooth=args.smooth, free_wrist=not known_base),
+    results = track(gen(), job.cams, init, fs, TrackSettings(smooth=args.smooth, free_wrist=not job.known_base),
                     model=model, on_frame=on_frame)
     if bar is not None:
         bar.close()
@@ -247,7 +282,7 @@ def _run_track(args, model, cams, frames, load, init, fs, out, known_base) -> in
         doc["lost_reason"] = f.reason
         if "errors" in doc:
             errs.append(doc["errors"]["mean_deg"])
-        jio.write_json_atomic(out / f"{f.name}.json", doc)
+        write_json_atomic(job.out / f"{f.name}.json", doc)
     if not args.quiet:
         n_re = sum(f.reinitialised for f in results)
         if len(stamps) > 2:
@@ -257,35 +292,26 @@ def _run_track(args, model, cams, frames, load, init, fs, out, known_base) -> in
             rate = "too few frames for a rate"
         print(f"tracked {len(results)} frames: {rate}, {n_re} (re)initialisation(s)"
               + (f", mean joint error {np.mean(errs):.2f} deg" if errs else ""))
-        print(f"wrote {len(results)} result file(s) to {out}/")
+        print(f"wrote {len(results)} result file(s) to {job.out}/")
     return 0 if all(f.result.ok for f in results) else 1
 
 
-def _run_calibrate(args, model, cams, frames, load, init, fs, out, known_base) -> int:
-    from ..hand.profile import save_profile
-    from .common import pose_errors
-    from .shape import ShapeSettings, calibrate_shape, describe
-
+def _run_calibrate(args, job: _Job) -> int:
     masks, truths, starts = [], [], []
-    for fr in frames:
-        m, t, _ = load(fr)
+    for fr in job.frames:
+        m, t, _ = job.load(fr)
         masks.append(m)
         truths.append(t)
-        if init is not None:
-            starts.append(init)
-        elif not args.capture:
-            from ..sim import base_pose
-            starts.append(base_pose())
-        else:
-            starts.append(_init_capture(model, m, cams, fs))
-    res = calibrate_shape(masks, cams, np.stack(starts), side=model.side, fit_settings=fs, center=fs.center,
-                          settings=ShapeSettings(segments=args.segments, free_wrist=not known_base),
-                          notes={"capture": str(args.capture or "built-in scene"), "frame_names": list(frames)})
-    path = save_profile(out / "hand_profile.json", res.profile)
+        starts.append(_start_pose(args, job, m))
+    res = calibrate_shape(masks, job.cams, np.stack(starts), side=job.model.side, fit_settings=job.fs,
+                          center=job.fs.center,
+                          settings=ShapeSettings(segments=args.segments, free_wrist=not job.known_base),
+                          notes={"capture": str(args.capture or "built-in scene"), "frame_names": list(job.frames)})
+    path = save_profile(job.out / "hand_profile.json", res.profile)
     if not args.quiet:
         for line in describe(res):
             print("  " + line)
-        for fr, t, p in zip(frames, truths, res.poses):
+        for fr, t, p in zip(job.frames, truths, res.poses):
             if t is not None:
                 e = pose_errors(p, t)
                 print(f"  {fr}: pose error mean {float(e['mean_deg']):.2f} deg, max {float(e['max_deg']):.2f} deg")
@@ -294,23 +320,12 @@ def _run_calibrate(args, model, cams, frames, load, init, fs, out, known_base) -
 
 
 def _init_capture(model, masks, cams, fs):
-    from ..carve import carve
-    from ..field import build_field
-    from .init import init_from_voxels
-    from .lm import make_coverage
-
     vm = carve(masks, cams, level=min(fs.level, 6), center=fs.center, size=fs.size)
     field = build_field(vm)
     return init_from_voxels(vm, model, field, fs.lm, coverage=make_coverage(masks, cams, fs.center))
 
 
 def _result_doc(model, res, truth, frame, fs) -> dict:
-    import jax.numpy as jnp
-
-    from ..hand import TIP_NAMES, fingertips, joint_positions
-    from ..io import pose_to_dict
-    from .common import pose_errors
-
     pose = np.asarray(res.pose, np.float64)
     tips = np.asarray(fingertips(model, jnp.asarray(pose, jnp.float32)), np.float64)
     joints = np.asarray(joint_positions(model, jnp.asarray(pose, jnp.float32)), np.float64)
@@ -332,7 +347,7 @@ def _result_doc(model, res, truth, frame, fs) -> dict:
         ef = pose_errors(pose, truth, model)
         doc["errors"] = {"mean_deg": float(ef["mean_deg"]), "max_deg": float(ef["max_deg"]),
                          "fingertips_mm": float(ef["tip_mm"]),
-                         "per_dof_deg": {n: float(v) for n, v in zip([d for d in __import__("jaxhand").DOF_NAMES[6:]], ef["per_dof_deg"])}}
+                         "per_dof_deg": {DOF_NAMES[i]: float(v) for i, v in zip(FINGER_DOFS, ef["per_dof_deg"])}}
         doc["trace"]["mean_error_deg"] = np.asarray(e["mean_deg"]).round(4).tolist()
     return doc
 

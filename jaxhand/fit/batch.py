@@ -4,10 +4,11 @@
 :func:`jaxhand.fit.fit_lm` per frame, in one of two ways:
 
 * ``"loop"``: one jitted call per frame (the per-frame fitters themselves);
-* ``"vmap"``: one jitted ``jax.vmap`` of the method's core over the batch, the batch padded
-  (copies of its last frame) to a fixed size that is a multiple of the devices and placed
-  with a ``NamedSharding`` over a 1-D mesh of the local devices, so the lanes run in
-  parallel on an accelerator (or several) and every chunk of one size reuses one program.
+* ``"vmap"``: one jitted ``jax.vmap`` of the method's core (:func:`vmapped_core`) over the
+  batch, the batch padded (copies of its last frame) to a fixed size that is a multiple of
+  the devices and placed with a ``NamedSharding`` over a 1-D mesh of the local devices, so
+  the lanes run in parallel on an accelerator (or several) and every chunk of one size
+  reuses one program.
 
 ``"auto"`` loops on the CPU and vmaps elsewhere. On 2 CPU cores the vmapped solve was
 slower than the loop (docs/sweeps.md, ``benchmarks/sweep.py``): the cores get no
@@ -15,83 +16,33 @@ parallelism from the batch axis that they do not already get from a frame's vert
 under ``vmap`` the solver's data-dependent branches become selects that compute both sides.
 Both fitters are fixed-length scans whose finished frames repeat their final state, so no
 lane of a batch changes its result by waiting for a slower one.
+
+What it holds: :func:`fit_batch`, :func:`vmapped_core`, :func:`auto_batch_mode` and the
+input checks. The result type (:class:`BatchFitResult`) is in :mod:`jaxhand.fit.result`;
+the per-frame cores are :func:`jaxhand.fit.paper.paper_core` and
+:func:`jaxhand.fit.lm.lm_core`.
 """
 
 from __future__ import annotations
 
-import collections
 import functools
-from typing import Any, Sequence
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from ..errors import FitError
-from ..field import Field
 from ..hand import N_DOF, HandModel
-from .common import FitResult, LMSettings, PaperSettings
+from .coverage import empty_coverage
+from .lm import fit_lm, lm_core
+from .paper import fit_paper, paper_core
+from .result import BatchFitResult
+from .settings import FitSettings, LMSettings, PaperSettings, needs_coverage
 
-__all__ = ["BATCH_MODES", "BatchFitResult", "fit_batch", "auto_batch_mode"]
+__all__ = ["BATCH_MODES", "BatchFitResult", "fit_batch", "auto_batch_mode", "vmapped_core", "stack_frames"]
 
 BATCH_MODES = ("auto", "loop", "vmap")
-
-#: Traces of the vmapped cores per method (a test checks that one shape traces once).
-_TRACES: collections.Counter = collections.Counter()
-
-
-class BatchFitResult(eqx.Module):
-    """Stacked outcome of :func:`fit_batch` for ``B`` frames (the padding removed).
-
-    ``pose`` (B, 31) radians/mm; ``trace_pose`` (B, T, 31), ``trace_cost`` (B, T),
-    ``trace_inside`` (B, T) per iteration (as :class:`FitResult`'s, row 0 the start);
-    ``iterations`` (B,); ``done`` (B,) converged before the cap; ``ok`` (B,) no NaN.
-    Static: ``method`` (``paper`` / ``lm``), ``mode`` (``loop`` / ``vmap``), ``batch_size``
-    (frames per compiled call: 1 for the loop, the padded batch for ``vmap``) and
-    ``n_devices`` (devices the batch ran on). ``results()`` gives one :class:`FitResult`
-    per frame."""
-
-    pose: Any
-    trace_pose: Any
-    trace_cost: Any
-    trace_inside: Any
-    iterations: Any
-    done: Any
-    ok: Any
-    method: str = eqx.field(static=True, default="")
-    mode: str = eqx.field(static=True, default="")
-    batch_size: int = eqx.field(static=True, default=1)
-    n_devices: int = eqx.field(static=True, default=1)
-
-    def __len__(self) -> int:
-        return int(self.pose.shape[0])
-
-    @property
-    def inside_rate(self):
-        """(B,) final fraction of vertices inside the voxel model."""
-        return self.trace_inside[:, -1]
-
-    @property
-    def status(self) -> list[str]:
-        """Per frame ``"converged"``, ``"max_iter"`` or ``"nan"`` (as the per-frame fitters)."""
-        done, ok = np.asarray(self.done), np.asarray(self.ok)
-        return [_status(bool(d), bool(o)) for d, o in zip(done, ok)]
-
-    def result(self, i: int) -> FitResult:
-        """Frame ``i`` as a :class:`FitResult`."""
-        ok = bool(self.ok[i])
-        return FitResult(pose=self.pose[i], trace_pose=self.trace_pose[i], trace_cost=self.trace_cost[i],
-                         trace_inside=self.trace_inside[i], iterations=self.iterations[i],
-                         inside_rate=self.trace_inside[i, -1], ok=ok,
-                         status=_status(bool(self.done[i]), ok), method=self.method)
-
-    def results(self) -> list[FitResult]:
-        return [self.result(i) for i in range(len(self))]
-
-
-def _status(done: bool, ok: bool) -> str:
-    return "nan" if not ok else ("converged" if done else "max_iter")
 
 
 def auto_batch_mode(backend: str | None = None) -> str:
@@ -100,8 +51,6 @@ def auto_batch_mode(backend: str | None = None) -> str:
 
 
 def _method_settings(settings):
-    from .api import FitSettings
-
     if isinstance(settings, FitSettings):
         return settings.method, (settings.paper if settings.method == "paper" else settings.lm)
     if isinstance(settings, PaperSettings):
@@ -111,7 +60,8 @@ def _method_settings(settings):
     raise FitError(f"fit_batch: settings must be FitSettings, PaperSettings or LMSettings, got {type(settings).__name__}")
 
 
-def _stack(trees):
+def stack_frames(trees):
+    """Per-frame pytrees (fields, coverage data) stacked on a leading batch axis."""
     return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
 
 
@@ -125,7 +75,7 @@ def _batched(items, kind: str, ndim: int, leaf):
         if not items:
             raise FitError(f"fit_batch: no {kind}s given")
         try:
-            st = _stack(list(items))
+            st = stack_frames(list(items))
         except (ValueError, TypeError) as e:
             raise FitError(f"fit_batch: the {kind}s must share one shape and static settings "
                            f"(same level, workspace and number of views): {e}") from None
@@ -148,50 +98,61 @@ def _pad(tree, B: int):
     return jax.tree.map(one, tree)
 
 
-def _mesh(n_dev: int):
-    from jax.sharding import Mesh
-    return Mesh(np.array(jax.local_devices()[:n_dev]), ("batch",))
-
-
-def _shard(tree, n_dev: int):
-    from jax.sharding import NamedSharding, PartitionSpec as P
+def _place(tree, n_dev: int, spec: PartitionSpec):
+    """``tree`` on a 1-D mesh of ``n_dev`` local devices: split along the batch axis
+    (``PartitionSpec("batch")``) or replicated (``PartitionSpec()``)."""
     if n_dev <= 1:
         return tree
-    return jax.device_put(tree, NamedSharding(_mesh(n_dev), P("batch")))
+    mesh = Mesh(np.array(jax.local_devices()[:n_dev]), ("batch",))
+    return jax.device_put(tree, NamedSharding(mesh, spec))
 
 
-_MODELS: dict = {}
-
-
-def _replicated_model(model, n_dev: int):
-    """The model on every device of the mesh (kept per model and device count)."""
-    from jax.sharding import NamedSharding, PartitionSpec as P
-    if n_dev <= 1:
-        return model
-    key = (id(model), n_dev)
-    if key not in _MODELS:
-        _MODELS.clear()
-        # The model is kept alive beside its copy, so its id stays its own.
-        _MODELS[key] = (model, jax.device_put(model, NamedSharding(_mesh(n_dev), P())))
-    return _MODELS[key][1]
-
-
-@functools.lru_cache(maxsize=64)
-def _vmapped_core(method: str, settings):
-    from .lm import _lm_core
-    from .paper import _paper_core
-
-    def one(model, field, p0, cov):
-        _TRACES[method] += 1
+@functools.partial(jax.jit, static_argnames=("method", "settings"))
+def vmapped_core(model, fields, poses, coverages, *, method: str, settings):
+    """The method's per-frame core (:func:`~jaxhand.fit.paper.paper_core` or
+    :func:`~jaxhand.fit.lm.lm_core`) vmapped over stacked ``fields``, ``poses`` (B, 31)
+    and ``coverages`` (ignored by ``paper``), one ``model`` for all; its outputs stacked."""
+    def one(field, p0, cov):
         if method == "paper":
-            return _paper_core(model, field, p0, settings)
-        return _lm_core(model, field, p0, cov, settings)
+            return paper_core(model, field, p0, settings)
+        return lm_core(model, field, p0, cov, settings)
 
-    return jax.jit(jax.vmap(one, in_axes=(None, 0, 0, 0)))
+    return jax.vmap(one)(fields, poses, coverages)
 
 
-def _needs_coverage(method: str, settings) -> bool:
-    return method == "lm" and settings.objective == "full" and settings.w_cover > 0
+def _loop(model, fields, F, P0, coverages, C, method, ms, need_cov) -> BatchFitResult:
+    rs = []
+    for i in range(len(P0)):
+        f = fields[i] if isinstance(fields, (list, tuple)) else _take(F, i)
+        if method == "paper":
+            rs.append(fit_paper(model, f, P0[i], ms))
+        else:
+            cov = (coverages[i] if isinstance(coverages, (list, tuple)) else _take(C, i)) if need_cov else None
+            rs.append(fit_lm(model, f, P0[i], ms, coverage=cov))
+    st = lambda a: jnp.stack([getattr(r, a) for r in rs])  # noqa: E731
+    return BatchFitResult(st("pose"), st("trace_pose"), st("trace_cost"), st("trace_inside"), st("iterations"),
+                          jnp.asarray([r.status == "converged" for r in rs]), jnp.asarray([r.ok for r in rs]),
+                          method=method, mode="loop", batch_size=1, n_devices=1)
+
+
+def _vmap(model, F, P0, C, n, method, ms, devices: int, pad_to: int) -> BatchFitResult:
+    n_local = len(jax.local_devices())
+    n_dev = min(devices or n_local, n_local)
+    if n_dev < 1:
+        raise FitError(f"fit_batch: devices must be >= 0, got {devices}")
+    B = -(-max(int(pad_to), n) // n_dev) * n_dev
+    if C is None:
+        C = jax.tree.map(lambda x: jnp.broadcast_to(x, (B,) + x.shape), empty_coverage())
+    else:
+        C = _pad(C, B)
+    split = PartitionSpec("batch")
+    pose, tp, tc, tr, it, done, ok = vmapped_core(
+        _place(model, n_dev, PartitionSpec()), _place(_pad(F, B), n_dev, split), _place(_pad(P0, B), n_dev, split),
+        _place(C, n_dev, split), method=method, settings=ms)
+    used = len(pose.sharding.device_set)  # what the batch actually ran on
+    cut = lambda x: x[:n]  # noqa: E731
+    return BatchFitResult(cut(pose), cut(tp), cut(tc), cut(tr), cut(it), cut(done), cut(ok),
+                          method=method, mode="vmap", batch_size=B, n_devices=used)
 
 
 def fit_batch(model: HandModel, fields, init_poses, coverages=None, settings=None, *, mode: str = "auto",
@@ -221,7 +182,7 @@ def fit_batch(model: HandModel, fields, init_poses, coverages=None, settings=Non
     if not np.all(np.isfinite(p)):
         raise FitError(f"fit_batch: init_poses has NaN/inf in frames {sorted({int(i) for i in np.nonzero(~np.isfinite(p))[0]})}")
     P0 = jnp.asarray(p, jnp.float32)
-    need_cov = _needs_coverage(method, ms)
+    need_cov = needs_coverage(method, ms)
     C = None
     if need_cov:
         if coverages is None:
@@ -230,37 +191,6 @@ def fit_batch(model: HandModel, fields, init_poses, coverages=None, settings=Non
         C, nc = _batched(coverages, "coverage", 3, "points")
         if nc != n:
             raise FitError(f"fit_batch: {nc} coverages for {n} fields")
-
     if mode == "loop":
-        from .lm import fit_lm
-        from .paper import fit_paper
-        rs = []
-        for i in range(n):
-            f = fields[i] if isinstance(fields, (list, tuple)) else _take(F, i)
-            if method == "paper":
-                rs.append(fit_paper(model, f, P0[i], ms))
-            else:
-                cov = (coverages[i] if isinstance(coverages, (list, tuple)) else _take(C, i)) if need_cov else None
-                rs.append(fit_lm(model, f, P0[i], ms, coverage=cov))
-        st = lambda a: jnp.stack([getattr(r, a) for r in rs])  # noqa: E731
-        return BatchFitResult(st("pose"), st("trace_pose"), st("trace_cost"), st("trace_inside"), st("iterations"),
-                              jnp.asarray([r.status == "converged" for r in rs]), jnp.asarray([r.ok for r in rs]),
-                              method=method, mode="loop", batch_size=1, n_devices=1)
-
-    n_local = len(jax.local_devices())
-    n_dev = min(devices or n_local, n_local)
-    if n_dev < 1:
-        raise FitError(f"fit_batch: devices must be >= 0, got {devices}")
-    B = -(-max(int(pad_to), n) // n_dev) * n_dev
-    if C is None:
-        from .lm import empty_coverage
-        e = empty_coverage()
-        C = jax.tree.map(lambda x: jnp.broadcast_to(x, (B,) + x.shape), e)
-    else:
-        C = _pad(C, B)
-    args = (_replicated_model(model, n_dev), _shard(_pad(F, B), n_dev), _shard(_pad(P0, B), n_dev), _shard(C, n_dev))
-    pose, tp, tc, tr, it, done, ok = _vmapped_core(method, ms)(*args)
-    used = len(pose.sharding.device_set)  # what the batch actually ran on
-    cut = lambda x: x[:n]  # noqa: E731
-    return BatchFitResult(cut(pose), cut(tp), cut(tc), cut(tr), cut(it), cut(done), cut(ok),
-                          method=method, mode="vmap", batch_size=B, n_devices=used)
+        return _loop(model, fields, F, P0, coverages, C, method, ms, need_cov)
+    return _vmap(model, F, P0, C, n, method, ms, devices, pad_to)

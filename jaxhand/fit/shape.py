@@ -28,16 +28,23 @@ where their joints are); ``"phalanx"`` -- one per bone, for captures with bent f
 ``rounds`` > 1 alternates the joint solve with the ordinary multi-start pose fit
 (:func:`~jaxhand.fit.api.fit_frame`) on the current shape, which re-seeds the poses of
 frames with bent fingers.
+
+What it holds: :func:`calibrate_shape`, :class:`ShapeResult`, :func:`shape_groups`,
+:func:`describe`, the per-frame silhouette data and the joint residuals. The settings
+(:class:`ShapeSettings`, ``SEGMENT_MODES``) are in :mod:`jaxhand.fit.settings` (re-exported
+here); the pose terms' formulas are :mod:`jaxhand.fit.objective`' and the contour sampling
+:mod:`jaxhand.fit.coverage`'s; the profile files and the template deformation are
+:mod:`jaxhand.hand.profile`'s.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
-import math
 import time
 from typing import Sequence
 
+import cv2
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -47,16 +54,16 @@ import optimistix as optx
 
 from ..camera import Camera, project
 from ..errors import FitError
-from ..hand import DOF_INDEX, FINGERS, N_DOF, HandModel, skin
+from ..hand import FINGERS, N_DOF, HandModel, default_hand, skin
 from ..hand.profile import LENGTH_BONES, N_LENGTH, HandProfile, ShapeParams, hand_dims, reshape
-from .common import check_pose
+from .api import fit_frame
+from .coverage import contour_samples, mm_per_px, stack_cameras
+from .pose import check_pose, free_dofs
+from .objective import coupling_term, limit_term, prior_term
+from .settings import SEGMENT_MODES, FitSettings, ShapeSettings
 
 __all__ = ["ShapeSettings", "ShapeResult", "calibrate_shape", "shape_groups", "describe", "SEGMENT_MODES"]
 
-SEGMENT_MODES = ("digit", "phalanx")
-_DEG = 180.0 / math.pi
-_PIP = tuple(DOF_INDEX[f"{f}_pip_flex"] for f in FINGERS)
-_DIP = tuple(DOF_INDEX[f"{f}_dip_flex"] for f in FINGERS)
 #: Every ``_STRIDE``-th vertex is a candidate nearest vertex of a contour sample.
 _STRIDE = 1
 #: Weight of a contour sample's offset along the contour relative to across it: vertices
@@ -64,44 +71,8 @@ _STRIDE = 1
 _TANGENTIAL = 0.25
 #: Pixels (from a hand pixel centre) a projected vertex may lie outside its mask for free.
 _SIL_SLACK = 1.0
-
-
-@dataclasses.dataclass(frozen=True)
-class ShapeSettings:
-    """Settings of :func:`calibrate_shape` (mm and degrees at this edge).
-
-    ``segments``: ``"digit"`` or ``"phalanx"`` (see the module); ``fit_width``: estimate
-    the palm-width factor; ``rounds``: joint solves (between two, a multi-start pose fit
-    on the current shape); ``steps``: LM steps per joint solve (static); ``n_contour``:
-    contour samples per view; ``w_sil``, ``w_cover`` (per mm), ``cover_cap_mm``: the
-    silhouette and coverage terms; ``w_limit``, ``w_prior``, ``w_couple`` (per degree):
-    the pose terms of the ``lm`` fitter; ``w_shape``: the length factors' prior (per
-    percent away from the scale); ``free_wrist``: fit the wrist's 6 DOF (default; off
-    when the hand base is known).
-    """
-
-    segments: str = "digit"
-    fit_width: bool = True
-    rounds: int = 1
-    steps: int = 40
-    n_contour: int = 256
-    w_sil: float = 1.0
-    w_cover: float = 0.5
-    cover_cap_mm: float = 12.0
-    w_limit: float = 3.0
-    w_prior: float = 0.05
-    w_couple: float = 0.3
-    w_shape: float = 0.05
-    free_wrist: bool = True
-    rtol: float = 1e-5
-    atol: float = 1e-5
-
-    def __post_init__(self):
-        if self.segments not in SEGMENT_MODES:
-            raise FitError(f"ShapeSettings.segments must be one of {SEGMENT_MODES}, got {self.segments!r}")
-        if self.rounds < 1 or self.steps < 1 or self.n_contour < 8:
-            raise FitError(f"ShapeSettings: rounds and steps must be >= 1 and n_contour >= 8, got "
-                           f"{self.rounds}, {self.steps}, {self.n_contour}")
+#: The length factors' prior is per percent.
+_PERCENT = 100.0
 
 
 def shape_groups(segments: str) -> tuple[tuple[str, tuple[str, ...]], ...]:
@@ -165,8 +136,6 @@ def _outside_dt(mask) -> np.ndarray:
     """Per pixel the distance (px) from its centre to the nearest hand pixel centre, less
     ``_SIL_SLACK``, 0 inside: a surface point on the outline (between a hand and a
     background pixel, or at a corner of the outline that covers no pixel centre) reads 0."""
-    import cv2
-
     m = (np.asarray(mask) > 0)
     d = cv2.distanceTransform((~m).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
     return np.maximum(d - _SIL_SLACK, 0.0).astype(np.float32)
@@ -175,8 +144,6 @@ def _outside_dt(mask) -> np.ndarray:
 def _contour_normals(mask, pts) -> np.ndarray:
     """Outward unit normals (P, 2) of a mask's outline at ``pts`` (P, 2) px: the
     gradient of its smoothed signed distance."""
-    import cv2
-
     m = (np.asarray(mask) > 0).astype(np.uint8)
     sd = (cv2.distanceTransform(1 - m, cv2.DIST_L2, 5) - cv2.distanceTransform(m, cv2.DIST_L2, 5))
     sd = cv2.GaussianBlur(sd.astype(np.float32), (0, 0), 1.5)
@@ -188,8 +155,6 @@ def _contour_normals(mask, pts) -> np.ndarray:
 
 
 def _frames_data(masks_list, cameras, n_contour, center) -> _Frames:
-    from .lm import contour_samples
-
     dts, cts, nts = [], [], []
     for f, masks in enumerate(masks_list):
         masks = np.asarray(masks)
@@ -207,12 +172,8 @@ def _frames_data(masks_list, cameras, n_contour, center) -> _Frames:
         nts.append(nrm)
     if len({d.shape for d in dts}) != 1:
         raise FitError("calibrate_shape: every frame's masks must have the same size")
-    c = np.asarray(center, np.float64)
-    mmpp = [max(float((np.asarray(cam.R, np.float64) @ c + np.asarray(cam.t, np.float64))[2]), 1.0)
-            / float(cam.K[0, 0]) for cam in cameras]
-    st = lambda f: jnp.stack([jnp.asarray(getattr(cm, f), jnp.float32) for cm in cameras])
-    return _Frames(st("K"), st("dist"), st("R"), st("t"), jnp.asarray(np.stack(dts)),
-                   jnp.asarray(np.stack(cts)), jnp.asarray(np.stack(nts)), jnp.asarray(mmpp, jnp.float32))
+    return _Frames(*stack_cameras(cameras), jnp.asarray(np.stack(dts)), jnp.asarray(np.stack(cts)),
+                   jnp.asarray(np.stack(nts)), mm_per_px(cameras, center))
 
 
 def _bilinear(img, uv):
@@ -233,6 +194,26 @@ def _bilinear(img, uv):
 # --------------------------------------------------------------------------- residuals
 
 
+class ShapeWeights(eqx.Module):
+    """The joint solve's weights (traced): ``sil``, ``cover`` (per mm), the pose terms'
+    ``limit``, ``prior``, ``couple`` (per degree, as :class:`~jaxhand.fit.objective.Weights`'),
+    ``shape`` (per percent) and ``cap`` the coverage cap (mm)."""
+
+    sil: jnp.ndarray
+    cover: jnp.ndarray
+    limit: jnp.ndarray
+    prior: jnp.ndarray
+    couple: jnp.ndarray
+    shape: jnp.ndarray
+    cap: jnp.ndarray
+
+    @classmethod
+    def of(cls, s: ShapeSettings) -> "ShapeWeights":
+        f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+        return cls(f(s.w_sil), f(s.w_cover), f(s.w_limit), f(s.w_prior), f(s.w_couple), f(s.w_shape),
+                   f(s.cover_cap_mm))
+
+
 class _Args(eqx.Module):
     template: HandModel
     data: _Frames
@@ -240,7 +221,7 @@ class _Args(eqx.Module):
     prior: jnp.ndarray  # (F, 31) start poses of the pose prior
     G: jnp.ndarray  # (19, G) length groups
     mask: jnp.ndarray  # (2 + G,) 1 for the shape parameters this stage solves for
-    w: jnp.ndarray  # (7,) sil, cover, limit, prior, couple, shape, cap
+    w: ShapeWeights
 
 
 def _params_of(theta, args: _Args) -> ShapeParams:
@@ -263,19 +244,12 @@ def _frame_residuals(model, pose, start, dt, contour, normal, args: _Args):
         e = (uv[j] - pts) * s
         across = jnp.sum(e * nrm, -1)
         along = nrm[:, 0] * e[:, 1] - nrm[:, 1] * e[:, 0]
-        cap = w[6]
+        cap = w.cap
         return r_sil, jnp.concatenate([cap * jnp.tanh(across / cap), _TANGENTIAL * cap * jnp.tanh(along / cap)])
 
     r_sil, r_cov = jax.vmap(view)(d.K, d.dist, d.R, d.t, dt, contour, normal, d.mm_per_px)
-    lo, hi = model.lower[6:], model.upper[6:]
-    th = pose[6:]
-    rng_deg = _DEG * (hi - lo)
-    pip, dip = pose[jnp.asarray(_PIP)], pose[jnp.asarray(_DIP)]
-    return jnp.concatenate([
-        w[0] * r_sil.reshape(-1), w[1] * r_cov.reshape(-1),
-        w[2] * _DEG * (jax.nn.relu(th - hi) + jax.nn.relu(lo - th)),
-        w[3] * _DEG * (th - start[6:]) * (90.0 / rng_deg),
-        w[4] * _DEG * (dip - (2.0 / 3.0) * pip)])
+    return jnp.concatenate([w.sil * r_sil.reshape(-1), w.cover * r_cov.reshape(-1), limit_term(model, pose, w).r,
+                            prior_term(model, pose, start, w).r, coupling_term(pose, w).r])
 
 
 def _residuals(y, args: _Args, *, free):
@@ -284,7 +258,7 @@ def _residuals(y, args: _Args, *, free):
     poses = args.base.at[:, jnp.asarray(free)].set(X)
     r = jax.vmap(lambda p, s, dt, c, n: _frame_residuals(model, p, s, dt, c, n, args))(
         poses, args.prior, args.data.dt, args.data.contour, args.data.normal)
-    return jnp.concatenate([r.reshape(-1), args.w[5] * 100.0 * theta[2:]])
+    return jnp.concatenate([r.reshape(-1), args.w.shape * _PERCENT * theta[2:]])
 
 
 @eqx.filter_jit
@@ -330,8 +304,6 @@ def calibrate_shape(masks_list: Sequence, cameras: Sequence[Camera], init_poses,
     in the profile's ``calibration`` record. Frames of an open hand (fingers straight,
     some spread) fix the scale, palm and digit lengths; bent fingers fix the phalanges.
     """
-    from ..hand import default_hand
-
     t_start = time.perf_counter()
     if side not in ("right", "left"):
         raise FitError(f"calibrate_shape: side must be 'right' or 'left', got {side!r}")
@@ -347,8 +319,8 @@ def calibrate_shape(masks_list: Sequence, cameras: Sequence[Camera], init_poses,
     s = settings
     data = _frames_data(masks_list, cameras, s.n_contour, center)
     G = jnp.asarray(_group_matrix(s.segments))
-    w = jnp.asarray([s.w_sil, s.w_cover, s.w_limit, s.w_prior, s.w_couple, s.w_shape, s.cover_cap_mm], jnp.float32)
-    free = tuple(range(N_DOF)) if s.free_wrist else tuple(range(6, N_DOF))
+    w = ShapeWeights.of(s)
+    free = free_dofs(not s.free_wrist)
     theta = jnp.zeros(2 + G.shape[1], jnp.float32)
     poses = jnp.asarray(P, jnp.float32)
     costs, steps = [], []
@@ -390,8 +362,6 @@ def calibrate_shape(masks_list: Sequence, cameras: Sequence[Camera], init_poses,
 
 def _refit_poses(masks_list, cameras, poses, theta, G, template, fit_settings):
     """Multi-start pose fits (``fit_frame``) of every frame on the shape ``theta``."""
-    from .api import FitSettings, fit_frame
-
     fs = fit_settings or FitSettings()
     model = reshape(template, ShapeParams(theta[0], theta[1], G @ theta[2:]))
     out = []

@@ -19,6 +19,10 @@ that is still lost, also from the voxel model's principal axes
 
 Carving and the distance field of the next frames run in a background thread while the
 current frame is fitted (``prefetch``), so the stages overlap where cores are free.
+
+What it holds: :func:`track`, :class:`TrackFrame` and the lost-track test. The settings
+(:class:`TrackSettings`) are in :mod:`jaxhand.fit.settings` (re-exported here); each
+frame's fit is :func:`jaxhand.fit.lm.fit_lm`.
 """
 
 from __future__ import annotations
@@ -33,44 +37,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..hand import HandModel, default_hand
-from .api import FitSettings, carve_and_field, hand_centre
-from .common import FitResult, check_pose
-from .lm import fit_lm, make_coverage
+from .api import carve_and_field, elapsed_ms, hand_centre
+from .coverage import make_coverage
+from .init import init_from_voxels
+from .lm import fit_lm
+from .pose import FINGER_SLICE, WRIST_SLICE, check_pose
+from .result import FitResult
+from .settings import FitSettings, TrackSettings, needs_coverage
 
 __all__ = ["TrackSettings", "TrackFrame", "track"]
-
-
-@dataclasses.dataclass(frozen=True)
-class TrackSettings:
-    """``smooth``: weight of the temporal term (per degree of change from the previous
-    frame, scaled like the LM start prior, which it replaces); ``curl``: the per-digit
-    hypotheses move every flexion DOF ``±curl`` of its upper limit (0: a single start);
-    ``hyp_steps``: LM steps of each hypothesis; ``steps``: LM steps of the polish;
-    ``lost_inside``: a frame whose inside rate falls below this is lost; ``lost_cost``: or
-    whose final cost exceeds this multiple of the running median (over the last 20
-    tracked frames, once 3 are known); ``lost_jump_deg``: or whose largest finger joint
-    change exceeds this; ``free_wrist``: fit the wrist too (on by default: a tracked hand
-    moves); ``prefetch``: frames carved ahead in a background thread (0: none)."""
-
-    smooth: float = 0.1
-    curl: float = 0.12
-    hyp_steps: int = 2
-    steps: int = 2
-    lost_inside: float = 0.9
-    lost_cost: float = 4.0
-    lost_jump_deg: float = 45.0
-    free_wrist: bool = True
-    prefetch: int = 1
-
-    def __post_init__(self):
-        from ..errors import FitError
-
-        if self.steps < 1 or self.hyp_steps < 1:
-            raise FitError(f"TrackSettings: steps and hyp_steps must be >= 1, got {self.steps}, {self.hyp_steps}")
-        if not (0.0 <= self.curl < 1.0):
-            raise FitError(f"TrackSettings.curl must be in [0, 1), got {self.curl}")
-        if self.prefetch < 0:
-            raise FitError(f"TrackSettings.prefetch must be >= 0, got {self.prefetch}")
 
 
 class TrackFrame(NamedTuple):
@@ -83,10 +58,6 @@ class TrackFrame(NamedTuple):
     result: FitResult
     reinitialised: bool
     reason: str
-
-
-def _ms(t0):
-    return (time.perf_counter() - t0) * 1000.0
 
 
 class _Prepared(NamedTuple):
@@ -145,7 +116,7 @@ def track(frames: Iterable, cameras, init_pose, settings: FitSettings = FitSetti
     starts = (0.0, ts.curl, -ts.curl) if ts.curl > 0 else (0.0,)
     lm_warm = dataclasses.replace(lm_full, starts=starts, refine=(), start_steps=ts.hyp_steps, max_steps=ts.steps,
                                   w_prior=ts.smooth)
-    need_cov = settings.lm.objective == "full" and settings.lm.w_cover > 0
+    need_cov = needs_coverage("lm", settings.lm)
     out: list[TrackFrame] = []
     prev, costs = None, []
     # Every frame's crop is centred on the start pose's hand (a sequence's hand moves a
@@ -163,7 +134,7 @@ def track(frames: Iterable, cameras, init_pose, settings: FitSettings = FitSetti
         else:
             costs.append(float(res.trace_cost[-1]))
         jax.block_until_ready(res.pose)
-        times = dict(p.times, fit=_ms(t0))
+        times = dict(p.times, fit=elapsed_ms(t0))
         times["total"] = sum(times.values())
         res = dataclasses.replace(res, time_ms=times)
         prev = np.asarray(res.pose, np.float32)
@@ -181,7 +152,7 @@ def _lost(res: FitResult, prev, costs, ts: TrackSettings) -> str:
         return "inside"
     if len(costs) >= 3 and float(res.trace_cost[-1]) > ts.lost_cost * float(np.median(costs[-20:])):
         return "cost"
-    if np.degrees(np.abs(np.asarray(res.pose)[6:] - prev[6:])).max() > ts.lost_jump_deg:
+    if np.degrees(np.abs(np.asarray(res.pose)[FINGER_SLICE] - prev[FINGER_SLICE])).max() > ts.lost_jump_deg:
         return "jump"
     return ""
 
@@ -193,11 +164,9 @@ def _reinit(model, p: _Prepared, prev, pose0, lm_full, cov, ts: TrackSettings) -
         start = pose0
     else:
         start = np.zeros_like(prev)
-        start[:6] = prev[:6]
+        start[WRIST_SLICE] = prev[WRIST_SLICE]
     res = fit_lm(model, p.field, start, lm_full, coverage=cov)
     if prev is not None and (not res.ok or float(res.inside_rate) < ts.lost_inside) and ts.free_wrist:
-        from .init import init_from_voxels
-
         alt = fit_lm(model, p.field, init_from_voxels(p.vm, model, p.field, lm_full, coverage=cov),
                      lm_full, coverage=cov)
         if alt.ok and (not res.ok or float(alt.trace_cost[-1]) < float(res.trace_cost[-1])):

@@ -1,0 +1,164 @@
+"""The silhouette coverage data of the ``lm`` fitter: every contour sample of every mask
+should have a projected hand point near it, so fingers cannot hide inside the hull.
+
+What it holds: :class:`Coverage` (stacked cameras, ``N_CONTOUR`` 2-D contour samples per
+view, mm per px at the workspace), :func:`make_coverage` / :func:`empty_coverage`,
+:func:`contour_samples`, the camera helpers the shape calibration shares
+(:func:`stack_cameras`, :func:`mm_per_px`), the candidates a sample may be explained by
+(:func:`coverage_candidates`, :func:`candidate_parts`), the nearest-candidate assignment
+(:func:`assign_contours`) and the capped residual of an assigned point with its gradient
+(:func:`coverage_terms`, :func:`coverage_residuals`). The weighting and the Jacobian with
+respect to the pose are in :mod:`jaxhand.fit.objective`.
+"""
+
+from __future__ import annotations
+
+import cv2
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..camera import Camera, project
+from ..errors import FitError
+from ..hand import HandModel
+from ..hand.forearm import forearm_points, posed_forearm
+
+__all__ = ["N_CONTOUR", "ASSIGN_STRIDE", "Coverage", "contour_samples", "stack_cameras", "mm_per_px",
+           "make_coverage", "empty_coverage", "coverage_candidates", "candidate_parts", "assign_contours",
+           "coverage_terms", "coverage_residuals"]
+
+#: Silhouette contour samples per view in the coverage term (static).
+N_CONTOUR = 224
+#: Every ``ASSIGN_STRIDE``-th vertex is a candidate for a contour sample's nearest vertex
+#: (neighbouring vertices are a few mm apart, well under the coverage cap).
+ASSIGN_STRIDE = 2
+#: The part number of the forearm stub's candidates (after palm 0, thumb 1, fingers 2-5).
+FOREARM_PART = 6
+
+
+class Coverage(eqx.Module):
+    """What the coverage term needs: the stacked cameras and, per view, ``N_CONTOUR``
+    points (px) sampled evenly along the silhouette's contours, and the mm per px at the
+    workspace (to express the residual in mm)."""
+
+    K: jnp.ndarray  # (N, 3, 3)
+    dist: jnp.ndarray  # (N, 5)
+    R: jnp.ndarray  # (N, 3, 3)
+    t: jnp.ndarray  # (N, 3)
+    points: jnp.ndarray  # (N, N_CONTOUR, 2)
+    mm_per_px: jnp.ndarray  # (N,)
+
+
+def contour_samples(mask, n: int = N_CONTOUR) -> np.ndarray:
+    """``n`` points (n, 2) in px, evenly spaced along all contours of a mask (outer
+    outlines and holes)."""
+    m = (np.asarray(mask) > 0).astype(np.uint8)
+    cs, _ = cv2.findContours(m, cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE)
+    pts = np.concatenate([c[:, 0, :] for c in cs], 0).astype(np.float32) if cs else np.zeros((1, 2), np.float32)
+    idx = np.linspace(0, len(pts), n, endpoint=False).astype(int)
+    return pts[idx]
+
+
+def stack_cameras(cameras) -> tuple:
+    """``(K (N, 3, 3), dist (N, 5), R (N, 3, 3), t (N, 3))`` of the cameras, float32."""
+    return tuple(jnp.stack([jnp.asarray(getattr(cm, f), jnp.float32) for cm in cameras])
+                 for f in ("K", "dist", "R", "t"))
+
+
+def mm_per_px(cameras, center) -> jnp.ndarray:
+    """Per camera (N,) the mm one pixel spans at the depth of ``center`` (3,) mm (the
+    workspace centre): residuals measured in px are expressed in mm with it."""
+    c = np.asarray(center, np.float64)
+    out = [max(float((np.asarray(cam.R, np.float64) @ c + np.asarray(cam.t, np.float64))[2]), 1.0)
+           / float(cam.K[0, 0]) for cam in cameras]
+    return jnp.asarray(out, jnp.float32)
+
+
+def make_coverage(masks, cameras, center=(0.0, 0.0, 0.0)) -> Coverage:
+    """Build the coverage data of one frame from its masks (N, H, W) and cameras."""
+    pts = np.stack([contour_samples(m) for m in masks])
+    return Coverage(*stack_cameras(cameras), jnp.asarray(pts), mm_per_px(cameras, center))
+
+
+def empty_coverage(n_views: int = 1) -> Coverage:
+    """Placeholder coverage data of the right structure, for fits that do not use it."""
+    z = jnp.zeros
+    return Coverage(jnp.tile(jnp.eye(3), (n_views, 1, 1)), z((n_views, 5)), jnp.tile(jnp.eye(3), (n_views, 1, 1)),
+                    z((n_views, 3)).at[:, 2].set(1000.0), z((n_views, N_CONTOUR, 2)), jnp.ones(n_views))
+
+
+def _project_views(cov: Coverage, v):
+    return jax.vmap(lambda K, d, R, t: project(Camera(K, d, R, t), v)[0])(cov.K, cov.dist, cov.R, cov.t)
+
+
+def _project_jac(cov: Coverage, pts):
+    """Pixels (N, K, 2) of world points ``pts`` (N, K, 3) (one set per view) and their
+    Jacobians d uv / d p (N, K, 2, 3)."""
+    def one(K, d, R, t, P):
+        cam = Camera(K, d, R, t)
+        f = lambda q: project(cam, q)[0]  # noqa: E731
+        return f(P), jax.vmap(jax.jacfwd(f))(P)
+
+    return jax.vmap(one)(cov.K, cov.dist, cov.R, cov.t, pts)
+
+
+def coverage_candidates(model: HandModel, pose, v, forearm: bool):
+    """The points a contour sample may be explained by (C, 3): every ``ASSIGN_STRIDE``-th
+    surface vertex of ``v`` (V, 3) and, with ``forearm``, the forearm stub's points
+    (:mod:`jaxhand.hand.forearm`; rigid with the wrist)."""
+    cand = v[::ASSIGN_STRIDE]
+    if forearm:
+        cand = jnp.concatenate([cand, posed_forearm(model, pose, forearm_points(model.shape.scale))])
+    return cand
+
+
+def candidate_parts(model: HandModel, forearm: bool) -> np.ndarray:
+    """Part of every candidate (0 palm, 1 thumb, 2-5 fingers, 6 forearm stub)."""
+    part = np.asarray(model.part)[::ASSIGN_STRIDE]
+    if forearm:
+        part = np.concatenate([part, np.full(len(forearm_points(model.shape.scale)), FOREARM_PART)])
+    return part.astype(np.int32)
+
+
+def assign_contours(cov: Coverage, cand):
+    """Nearest projected candidate (N, N_CONTOUR) int32 of every contour sample.
+
+    One integer min-reduction: the key packs the squared distance (quantised to ¼ px²,
+    clamped far beyond the coverage cap) above the candidate's index, so the minimum key
+    holds the nearest candidate (the first of those within ¼ px² of the nearest). XLA's
+    CPU argmin (a variadic reduction) is ~5x slower; the layout (N, C, K) reduces over
+    the middle axis, vectorised along the samples."""
+    uv = _project_views(cov, cand)  # (N, C, 2)
+    p = cov.points
+    d2 = (p[:, None, :, 0] - uv[:, :, None, 0]) ** 2 + (p[:, None, :, 1] - uv[:, :, None, 1]) ** 2
+    n = d2.shape[1]
+    bits = max(1, (n - 1).bit_length())
+    if bits > 16:
+        raise FitError(f"assign_contours: {n} candidates is too many for the packed key")
+    far = (2.0 ** (31 - bits) - 1.0) / 4.0  # px²: 512 px for the default ~1500 candidates
+    key = (jnp.minimum(d2, far) * 4.0).astype(jnp.int32) * (2 ** bits) + jnp.arange(n, dtype=jnp.int32)[None, :, None]
+    return jnp.min(key, 1) & (2 ** bits - 1)
+
+
+def coverage_terms(cov: Coverage, pts, cap):
+    """The coverage residuals (N, K) of the assigned points ``pts`` (N, K, 3): per contour
+    sample the distance (mm at the workspace) to its assigned projected point, robustly
+    capped (``cap * tanh(r / cap)``), and their gradients with respect to those points
+    (N, K, 3) (unused by callers that need only the values, and then removed under
+    ``jit``)."""
+    uv, Juv = _project_jac(cov, pts)
+    e = uv - cov.points
+    nrm = jnp.sqrt(jnp.sum(e * e, -1) + 1e-6)
+    sc = cov.mm_per_px[:, None]
+    t = jnp.tanh(nrm * sc / cap)
+    drc = (1.0 - t ** 2) * sc / nrm  # d rc / d e = drc * e
+    return cap * t, jnp.einsum("nk,nkc,nkcd->nkd", drc, e, Juv)
+
+
+def coverage_residuals(cov: Coverage, cand, assign, cap):
+    """:func:`coverage_terms`' values for the candidates ``cand`` (C, 3) assigned by
+    ``assign`` (N, K), flattened (N * K,). The assignment (nearest candidate) is made
+    without gradient at every evaluation (so the cost is exact), and the Jacobian flows
+    only through the assigned points."""
+    return coverage_terms(cov, cand[assign], cap)[0].reshape(-1)

@@ -1,0 +1,229 @@
+"""Every settings class of the fitters, and the names they choose from.
+
+What it holds: :class:`PaperSettings` (the literal method), :class:`LMSettings` (the
+reformulation), :class:`FitSettings` (one frame end to end: method, octree level,
+workspace, field level), :class:`TrackSettings` (sequences), :class:`ShapeSettings`
+(per-user shape calibration), the method, objective and segment-mode names, and
+:func:`needs_coverage`. These are frozen, hashable dataclasses (static arguments of the
+jitted cores), with degrees and mm at this edge; configs build them with
+:func:`jaxhand.config.build_settings`.
+
+What it does not hold: the traced weights the residuals read (:mod:`jaxhand.fit.objective`
+builds them from these settings) or anything that runs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from ..camera import WORKSPACE_SIZE_MM
+from ..errors import FitError
+
+__all__ = ["METHODS", "OBJECTIVES", "FORCES", "SEGMENT_MODES", "needs_coverage", "PaperSettings",
+           "LMSettings", "FitSettings", "TrackSettings", "ShapeSettings"]
+
+#: The fitting methods, as named in settings, configs and the command line.
+METHODS = ("paper", "lm")
+#: ``LMSettings.objective``: the outside penalty alone, or with the other residual groups.
+OBJECTIVES = ("paper", "full")
+#: ``PaperSettings.force``: the attraction force's magnitude.
+FORCES = ("distance", "unit")
+#: ``ShapeSettings.segments``: how the bone-length factors are grouped.
+SEGMENT_MODES = ("digit", "phalanx")
+
+
+def needs_coverage(method: str, settings) -> bool:
+    """Whether ``method`` with its ``settings`` (:class:`LMSettings` for ``lm``) uses the
+    silhouette coverage data (:func:`jaxhand.fit.make_coverage`)."""
+    return method == "lm" and settings.objective == "full" and settings.w_cover > 0
+
+
+@dataclasses.dataclass(frozen=True)
+class PaperSettings:
+    """The literal method's settings (degrees and mm at this edge).
+
+    ``step_deg``: the fixed joint step Δα; ``step_mm``: the wrist's translation step;
+    ``max_iter``: the iteration cap; ``inside_threshold``: stop when this fraction of the
+    vertices is inside (1.0 = the paper's ``Out = 0``); ``freeze_wrist``: keep the hand
+    base fixed (the paper's simulator set-up); ``force``: ``"distance"`` (magnitude = outside
+    distance, the matching force of the ½d² penalty) or ``"unit"`` (every outside vertex
+    pulls with 1).
+    """
+
+    step_deg: float = 1.0
+    step_mm: float = 1.0
+    max_iter: int = 40
+    inside_threshold: float = 1.0
+    freeze_wrist: bool = True
+    force: str = "distance"
+    clip_limits: bool = True
+
+    def __post_init__(self):
+        if self.force not in FORCES:
+            raise FitError(f"PaperSettings.force must be 'distance' or 'unit', got {self.force!r}")
+        if self.max_iter < 1:
+            raise FitError(f"PaperSettings.max_iter must be >= 1, got {self.max_iter}")
+
+
+@dataclasses.dataclass(frozen=True)
+class LMSettings:
+    """The reformulation's settings.
+
+    ``objective``: ``"paper"`` (the outside penalty alone) or ``"full"`` (plus the terms
+    below); ``w_*`` are the weights of the residual groups (0 switches one off; the
+    formulas are in :mod:`jaxhand.fit.objective`): ``w_out`` outside distance per vertex
+    (mm), ``w_limit`` joint-limit violation (per degree), ``w_cover`` coverage: every
+    silhouette contour sample should have a projected hand vertex near it (mm at the
+    workspace, robustly capped at ``cover_cap_mm``), ``w_prior`` a weak pull toward the
+    start pose (per degree), ``w_couple`` the DIP ≈ ⅔ PIP coupling (per degree),
+    ``w_extend`` finger MP/PIP/DIP extension past straight (per degree; within the limits,
+    but the silhouettes cannot tell a straight finger from a small MP-back/PIP-forward
+    zig-zag). ``max_steps`` caps LM iterations (static); ``rtol``/``atol`` stop it.
+    ``starts``: the start hypotheses (objective ``full``), each a curl fraction (every
+    digit's flexion DOFs moved that fraction of their upper limit) or a pair ``(proximal,
+    distal)`` (finger MP and thumb CM/MP by the first, PIP/DIP and thumb IP by the
+    second); all are solved in one batch for ``start_steps`` steps, each digit keeps the
+    hypothesis that explains its own data best, and the combination is polished for
+    ``max_steps``. One entry = a single start. ``refine``: a second round of the same kind
+    around the polished pose (offsets, negative = open; the pose itself is kept as a
+    hypothesis), ``refine_steps`` per hypothesis and ``refine_polish`` for the polish; ``()``
+    switches it off.
+    ``forearm``: the coverage term may explain contour samples by a forearm stub rigid
+    with the wrist (:mod:`jaxhand.hand.forearm`), so a forearm in the silhouettes does not
+    pull the palm or the thumb (harmless without one: no samples lie there).
+    ``out_rows`` (objective ``full``): the outside group keeps the vertices with the
+    largest outside distances only (0 = all ~2000): the Jacobian then needs the skinning
+    Jacobian of those and of the assigned contour candidates only (2x faster steps, the
+    same accuracy at 256; see docs/fitting.md).
+    """
+
+    objective: str = "full"
+    w_out: float = 1.0
+    w_limit: float = 3.0
+    w_cover: float = 0.3
+    w_prior: float = 0.05
+    w_couple: float = 0.3
+    w_extend: float = 0.5
+    starts: tuple = ((0.0, 0.0), (0.25, 0.25), (0.5, 0.0), (0.0, 0.5), (0.5, 0.5), (0.25, 0.75), (0.75, 0.75))
+    start_steps: int = 8
+    cover_cap_mm: float = 12.0
+    max_steps: int = 30
+    rtol: float = 1e-4
+    atol: float = 1e-4
+    freeze_wrist: bool = True
+    forearm: bool = True
+    refine: tuple = ((0.15, 0.0), (-0.15, 0.0), (0.0, 0.15), (0.0, -0.15))
+    refine_steps: int = 8
+    refine_polish: int = 15
+    out_rows: int = 256
+
+    def __post_init__(self):
+        if self.objective not in OBJECTIVES:
+            raise FitError(f"LMSettings.objective must be 'paper' or 'full', got {self.objective!r}")
+        if self.max_steps < 1:
+            raise FitError(f"LMSettings.max_steps must be >= 1, got {self.max_steps}")
+        for key in ("starts", "refine"):
+            for c in getattr(self, key):
+                pair = isinstance(c, tuple) and len(c) == 2 and all(isinstance(x, (int, float)) for x in c)
+                if not (isinstance(c, (int, float)) or pair):
+                    raise FitError(f"LMSettings.{key}: every entry is a curl fraction or a pair "
+                                   f"(proximal, distal), got {c!r}")
+        if not self.starts:
+            raise FitError("LMSettings.starts must hold at least one start")
+        if not (isinstance(self.out_rows, int) and self.out_rows >= 0):
+            raise FitError(f"LMSettings.out_rows must be an int >= 0 (0 = every vertex), got {self.out_rows!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class FitSettings:
+    """Everything a frame's fit needs besides the data. ``method``: ``paper`` or ``lm``;
+    ``level``: the octree's finest level; ``center``/``size``: the workspace cube (mm);
+    ``field_level``: the distance field's level (``None``: :func:`jaxhand.field.build_field`'s
+    default, the octree's level up to 8, i.e. 2 mm cells for the 512 mm cube; a coarser
+    field is faster to build, see docs/fitting.md); ``paper``/``lm``: the methods' own settings."""
+
+    method: str = "lm"
+    level: int = 7
+    center: tuple = (0.0, 0.0, 0.0)
+    size: float = WORKSPACE_SIZE_MM
+    field_level: int | None = None
+    paper: PaperSettings = PaperSettings()
+    lm: LMSettings = LMSettings()
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise FitError(f"unknown method {self.method!r}; expected one of {METHODS}")
+        if not (1 <= int(self.level) <= 9):
+            raise FitError(f"level must be in 1..9, got {self.level}")
+        if self.field_level is not None and not (1 <= int(self.field_level) <= int(self.level)):
+            raise FitError(f"field_level must be in 1..level ({self.level}), got {self.field_level}")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrackSettings:
+    """Settings of :func:`jaxhand.fit.track.track`. ``smooth``: weight of the temporal term
+    (per degree of change from the previous frame, scaled like the LM start prior, which
+    it replaces); ``curl``: the per-digit hypotheses move every flexion DOF ``±curl`` of its
+    upper limit (0: a single start); ``hyp_steps``: LM steps of each hypothesis; ``steps``:
+    LM steps of the polish; ``lost_inside``: a frame whose inside rate falls below this is
+    lost; ``lost_cost``: or whose final cost exceeds this multiple of the running median
+    (over the last 20 tracked frames, once 3 are known); ``lost_jump_deg``: or whose largest
+    finger joint change exceeds this; ``free_wrist``: fit the wrist too (on by default: a
+    tracked hand moves); ``prefetch``: frames carved ahead in a background thread (0: none)."""
+
+    smooth: float = 0.1
+    curl: float = 0.12
+    hyp_steps: int = 2
+    steps: int = 2
+    lost_inside: float = 0.9
+    lost_cost: float = 4.0
+    lost_jump_deg: float = 45.0
+    free_wrist: bool = True
+    prefetch: int = 1
+
+    def __post_init__(self):
+        if self.steps < 1 or self.hyp_steps < 1:
+            raise FitError(f"TrackSettings: steps and hyp_steps must be >= 1, got {self.steps}, {self.hyp_steps}")
+        if not (0.0 <= self.curl < 1.0):
+            raise FitError(f"TrackSettings.curl must be in [0, 1), got {self.curl}")
+        if self.prefetch < 0:
+            raise FitError(f"TrackSettings.prefetch must be >= 0, got {self.prefetch}")
+
+
+@dataclasses.dataclass(frozen=True)
+class ShapeSettings:
+    """Settings of :func:`jaxhand.fit.shape.calibrate_shape` (mm and degrees at this edge).
+
+    ``segments``: ``"digit"`` or ``"phalanx"`` (see :mod:`jaxhand.fit.shape`);
+    ``fit_width``: estimate the palm-width factor; ``rounds``: joint solves (between two, a
+    multi-start pose fit on the current shape); ``steps``: LM steps per joint solve
+    (static); ``n_contour``: contour samples per view; ``w_sil``, ``w_cover`` (per mm),
+    ``cover_cap_mm``: the silhouette and coverage terms; ``w_limit``, ``w_prior``,
+    ``w_couple`` (per degree): the pose terms of the ``lm`` fitter, with
+    :class:`LMSettings`' defaults; ``w_shape``: the length factors' prior (per percent away
+    from the scale); ``free_wrist``: fit the wrist's 6 DOF (default; off when the hand base
+    is known).
+    """
+
+    segments: str = "digit"
+    fit_width: bool = True
+    rounds: int = 1
+    steps: int = 40
+    n_contour: int = 256
+    w_sil: float = 1.0
+    w_cover: float = 0.5
+    cover_cap_mm: float = 12.0
+    w_limit: float = LMSettings.w_limit
+    w_prior: float = LMSettings.w_prior
+    w_couple: float = LMSettings.w_couple
+    w_shape: float = 0.05
+    free_wrist: bool = True
+    rtol: float = 1e-5
+    atol: float = 1e-5
+
+    def __post_init__(self):
+        if self.segments not in SEGMENT_MODES:
+            raise FitError(f"ShapeSettings.segments must be one of {SEGMENT_MODES}, got {self.segments!r}")
+        if self.rounds < 1 or self.steps < 1 or self.n_contour < 8:
+            raise FitError(f"ShapeSettings: rounds and steps must be >= 1 and n_contour >= 8, got "
+                           f"{self.rounds}, {self.steps}, {self.n_contour}")
