@@ -74,7 +74,7 @@ def test_reprojection_error_and_world(example):
 
 def test_rendered_corners_match_projection():
     """The renderer and the detector agree with cv2.projectPoints (distortion included)."""
-    cams = C._example_cameras("4view", 3)[:2]
+    cams = C.example_cameras("4view", 3)[:2]
     poses = C.example_board_poses(cams, 2, BOARD, seed=3)[:1]
     imgs = C.render_board_images(cams, poses, BOARD, seed=1)
     R, t = poses[0]
@@ -82,7 +82,7 @@ def test_rendered_corners_match_projection():
         found = C.detect_corners(stack[0], BOARD)
         assert found is not None, cam.name
         Xw = BOARD.object_points() @ R.T + t
-        uv, _ = cv2.projectPoints(Xw, C._rvec(np.asarray(cam.R, np.float64)), np.asarray(cam.t, np.float64),
+        uv, _ = cv2.projectPoints(Xw, cv2.Rodrigues(np.asarray(cam.R, np.float64))[0], np.asarray(cam.t, np.float64),
                                   np.asarray(cam.K, np.float64), np.asarray(cam.dist, np.float64))
         err = np.linalg.norm(found - uv.reshape(-1, 2), axis=1)
         assert err.mean() < 0.1 and err.max() < 0.4, (cam.name, err.mean(), err.max())
@@ -90,7 +90,7 @@ def test_rendered_corners_match_projection():
 
 def test_corner_order_is_canonical():
     """The same board turned by 180 degrees in the image gets the same corner numbering."""
-    cams = C._example_cameras("3view", 0)[:1]
+    cams = C.example_cameras("3view", 0)[:1]
     img = C.render_board_images(cams, C.example_board_poses(cams, 1, BOARD, seed=5), BOARD)[0][0]
     a = C.detect_corners(img, BOARD)
     b = C.detect_corners(np.ascontiguousarray(img[::-1, ::-1]), BOARD)
@@ -105,7 +105,8 @@ def test_bundle_adjustment_jacobian_matches_finite_differences():
     brd = np.concatenate([rng.normal(0, 0.5, (3, 3)), rng.normal(0, 30, (3, 3))], 1)
     oc, of = rng.integers(0, 2, 12), rng.integers(0, 3, 12)
     P = np.c_[rng.uniform(-100, 100, (12, 2)), np.zeros(12)]
-    _, d_intr, d_ext, d_brd = C._ba_project(intr, ext, brd, oc, of, P, jac=True)
+    uv, d_intr, d_ext, d_brd = C.project_corners_jacobian(intr, ext, brd, oc, of, P)
+    np.testing.assert_array_equal(uv, C.project_corners(intr, ext, brd, oc, of, P))
     h = 1e-6
     for arr_i, idx_of, dmat in ((0, oc, d_intr), (1, oc, d_ext), (2, of, d_brd)):
         base = [intr, ext, brd]
@@ -115,9 +116,51 @@ def test_bundle_adjustment_jacobian_matches_finite_differences():
                 minus = [a.copy() for a in base]
                 plus[arr_i][row, col] += h
                 minus[arr_i][row, col] -= h
-                num = (C._ba_project(*plus, oc, of, P) - C._ba_project(*minus, oc, of, P)) / (2 * h)
+                num = (C.project_corners(*plus, oc, of, P) - C.project_corners(*minus, oc, of, P)) / (2 * h)
                 ana = np.where((idx_of == row)[:, None], dmat[:, :, col], 0.0)
                 np.testing.assert_allclose(ana, num, rtol=1e-5, atol=1e-5 * max(1.0, np.abs(num).max()))
+
+
+def test_huber_scale_gives_the_huber_cost_and_its_jacobian():
+    """The scaled residual pair s r has |s r|^2 = Huber(|r|) and Jacobian s J + c r (r^T J),
+    checked on a linear r(p) = r0 + J p with corners on both sides of the threshold."""
+    rng = np.random.default_rng(1)
+    k = 1.0
+    r0 = rng.normal(0, 1.5, (40, 2))
+    J = rng.normal(0, 1, (40, 2, 3))
+    e = np.linalg.norm(r0, axis=1)
+    assert (e > k).sum() >= 10 and (e <= k).sum() >= 10
+    s, c = C.huber_scale(r0, k)
+    np.testing.assert_allclose(np.sum((s[:, None] * r0) ** 2, 1), np.where(e <= k, e * e, 2 * k * e - k * k), rtol=1e-12)
+    ana = s[:, None, None] * J + c[:, None, None] * r0[:, :, None] * (r0[:, None, :] @ J)
+
+    def scaled(p):
+        r = r0 + J @ p
+        return C.huber_scale(r, k)[0][:, None] * r
+
+    h = 1e-6
+    num = np.stack([(scaled(h * np.eye(3)[i]) - scaled(-h * np.eye(3)[i])) / (2 * h) for i in range(3)], -1)
+    np.testing.assert_allclose(ana, num, rtol=1e-6, atol=1e-8)
+
+
+def test_huber_loss_resists_outlying_corners(example):
+    """Twelve corners of three side views moved by 8 px (a misdetection): with the Huber
+    loss (the default, 1 px) the rig stays within the accuracy bound of the clean data
+    (measured: workspace projection within 0.17 px); plain least squares does not (2.3 px)."""
+    rng = np.random.default_rng(0)
+    det = dict(example["det"])
+    for key in [k for k in det if k[0] == "side"][:3]:
+        c = det[key].copy()
+        c[rng.choice(len(c), 4, replace=False)] += 8.0
+        det[key] = c
+    true = {c.name: c for c in read_cameras(example["true_cameras"])[0]}
+
+    def worst_projection(huber_px):
+        cams = C.calibrate_rig(det, example["sizes"], BOARD, camera_names=example["names"], huber_px=huber_px).cameras
+        return max(d["proj_px"] for d in C.compare_cameras(cams, [true[c.name] for c in cams], align=False).values())
+
+    assert worst_projection(1.0) < 0.5
+    assert worst_projection(None) > 1.0
 
 
 # ------------------------------------------------------------------ errors
