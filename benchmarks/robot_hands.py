@@ -162,11 +162,14 @@ class RobotHand:
         # OpenCV pixel centres are integers, OpenGL's at +0.5: principal point from the centre.
         cam.principal_pixel = [K[0, 2] + 0.5 - c.width / 2, K[1, 2] + 0.5 - c.height / 2]
 
+    def _id(self, kind: str, name: str) -> int:
+        i = self._mj.mj_name2id(self.m, getattr(self._mj.mjtObj, f"mjOBJ_{kind.upper()}"), name)
+        if i < 0:
+            raise RuntimeError(f"{self.name}: no {kind} {name!r}")
+        return i
+
     def _jid(self, name):
-        j = self._mj.mj_name2id(self.m, self._mj.mjtObj.mjOBJ_JOINT, name)
-        if j < 0:
-            raise RuntimeError(f"{self.name}: no joint {name!r}")
-        return j
+        return self._id("joint", name)
 
     def _map(self):
         """[(qpos address, range, ((DOF, factor), ...)), ...] for every driven joint."""
@@ -179,10 +182,7 @@ class RobotHand:
         return [(int(self.m.jnt_qposadr[j]), self.m.jnt_range[j].copy(), drive) for j, drive in out]
 
     def _body(self, name):
-        b = self._mj.mj_name2id(self.m, self._mj.mjtObj.mjOBJ_BODY, name)
-        if b < 0:
-            raise RuntimeError(f"{self.name}: no body {name!r}")
-        return b
+        return self._id("body", name)
 
     def _zero(self):
         self.d.qpos[:] = 0.0

@@ -190,6 +190,16 @@ def _agg(vals):
     return float(v.mean()), float(np.percentile(v, 5)), float(np.percentile(v, 95))
 
 
+def _band(ax, r, method, key, values, color):
+    """Method ``method``'s final mean joint error against ``r[key]`` at ``values``: the mean
+    as a line, the 5-95 % range as a band. Returns the colour."""
+    st = [_agg(r["err_mean_deg"][(r["method"] == method) & (r[key] == v)]) for v in values]
+    mean, lo, hi = (np.array(x) for x in zip(*st))
+    ax.plot(values, mean, "o-", color=color, label=method)
+    ax.fill_between(values, lo, hi, color=color, alpha=0.12, lw=0)
+    return color
+
+
 def plot_level_tradeoff(results):
     """Accuracy against speed over octree levels (the paper's §6.3): final mean joint
     error (5-95 % band) and ms per fitted frame (total, and the fit alone) per level."""
@@ -199,11 +209,7 @@ def plot_level_tradeoff(results):
     fig = _figure(9.0, 3.6)
     a1, a2 = fig.subplots(1, 2)
     for j, m in enumerate(methods):
-        c = _COLORS[j % len(_COLORS)]
-        st = [_agg(r["err_mean_deg"][(r["method"] == m) & (r["level"] == lv)]) for lv in levels]
-        mean, lo, hi = (np.array(x) for x in zip(*st))
-        a1.plot(levels, mean, "o-", color=c, label=m)
-        a1.fill_between(levels, lo, hi, color=c, alpha=0.12, lw=0)
+        c = _band(a1, r, m, "level", levels, _COLORS[j % len(_COLORS)])
         tt = [np.nanmean(r["t_total_ms"][(r["method"] == m) & (r["level"] == lv)]) for lv in levels]
         tf = [np.nanmean(r["t_fit_ms"][(r["method"] == m) & (r["level"] == lv)]) for lv in levels]
         a2.plot(levels, tt, "o-", color=c, label=f"{m}: total")
@@ -221,6 +227,23 @@ def plot_level_tradeoff(results):
     return fig
 
 
+def _per_value_axis(results, key):
+    """``(table, methods, the sorted values of column key, figure, its one axis)``."""
+    r = load_results(results)
+    fig = _figure(6.4, 3.6)
+    return r, _methods(r), sorted(set(r[key].tolist())), fig, fig.subplots()
+
+
+def _finish(fig, ax, xlabel, ylabel, title, grid_axis="both"):
+    """Label, grid, legend and title one axis of a single-axis figure; returns the figure."""
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3, axis=grid_axis)
+    ax.legend(fontsize=8)
+    ax.set_title(title, fontsize=11)
+    return fig
+
+
 def _bar_by(r, key, labels, xlabel, title):
     methods = _methods(r)
     fig = _figure(6.4, 3.6)
@@ -233,12 +256,7 @@ def _bar_by(r, key, labels, xlabel, title):
         ax.bar(x + (j - (len(methods) - 1) / 2) * w, mean, w, color=_COLORS[j % len(_COLORS)], label=m,
                yerr=np.vstack([mean - lo, hi - mean]), capsize=2, error_kw={"lw": 0.8})
     ax.set_xticks(x, [str(lab) for lab in labels])
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel("final mean joint error (deg)")
-    ax.grid(alpha=0.3, axis="y")
-    ax.legend(fontsize=8)
-    ax.set_title(title, fontsize=11)
-    return fig
+    return _finish(fig, ax, xlabel, "final mean joint error (deg)", title, grid_axis="y")
 
 
 def plot_error_vs_views(results):
@@ -250,23 +268,11 @@ def plot_error_vs_views(results):
 
 def plot_error_vs_noise(results):
     """Final error against the silhouette outline noise (px), per method."""
-    r = load_results(results)
-    methods = _methods(r)
-    noise = sorted(set(r["noise_px"].tolist()))
-    fig = _figure(6.4, 3.6)
-    ax = fig.subplots()
+    r, methods, noise, fig, ax = _per_value_axis(results, "noise_px")
     for j, m in enumerate(methods):
-        c = _COLORS[j % len(_COLORS)]
-        st = [_agg(r["err_mean_deg"][(r["method"] == m) & (r["noise_px"] == nz)]) for nz in noise]
-        mean, lo, hi = (np.array(v) for v in zip(*st))
-        ax.plot(noise, mean, "o-", color=c, label=m)
-        ax.fill_between(noise, lo, hi, color=c, alpha=0.12, lw=0)
-    ax.set_xlabel("silhouette outline noise (px)")
-    ax.set_ylabel("final mean joint error (deg)")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    ax.set_title("Error against silhouette noise", fontsize=11)
-    return fig
+        _band(ax, r, m, "noise_px", noise, _COLORS[j % len(_COLORS)])
+    return _finish(fig, ax, "silhouette outline noise (px)", "final mean joint error (deg)",
+                   "Error against silhouette noise")
 
 
 def plot_error_vs_degradation(results):
@@ -307,24 +313,16 @@ def plot_paper_vs_lm(results, *, level: int | None = None):
 def plot_basins(results, *, success_deg: float = 5.0):
     """Basins of convergence: the fraction of fits whose final mean joint error is below
     ``success_deg`` against the start perturbation (deg), per method."""
-    r = load_results(results)
-    methods = _methods(r)
-    pert = sorted(set(r["start_perturb_deg"].tolist()))
-    fig = _figure(6.4, 3.6)
-    ax = fig.subplots()
+    r, methods, pert, fig, ax = _per_value_axis(results, "start_perturb_deg")
     for j, m in enumerate(methods):
         rate = []
         for p in pert:
             e = r["err_mean_deg"][(r["method"] == m) & (r["start_perturb_deg"] == p)]
             rate.append(float(np.mean(np.nan_to_num(e, nan=np.inf) < success_deg)) if e.size else np.nan)
         ax.plot(pert, rate, "o-", color=_COLORS[j % len(_COLORS)], label=m)
-    ax.set_xlabel("start perturbation per finger DOF (deg, uniform half-range)")
-    ax.set_ylabel(f"success rate (error < {success_deg:g} deg)")
     ax.set_ylim(-0.05, 1.05)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    ax.set_title("Basins of convergence", fontsize=11)
-    return fig
+    return _finish(fig, ax, "start perturbation per finger DOF (deg, uniform half-range)",
+                   f"success rate (error < {success_deg:g} deg)", "Basins of convergence")
 
 
 #: The standard figures: file stem -> (function, the grid coordinate that must vary or None).
