@@ -21,10 +21,10 @@ import numpy as np
 
 from ..camera import Camera, project
 from ..errors import FitError
-from ..hand import HandModel
+from ..hand import DIGITS, HandModel
 from ..hand.forearm import forearm_points, posed_forearm
 
-__all__ = ["N_CONTOUR", "ASSIGN_STRIDE", "Coverage", "contour_samples", "stack_cameras", "mm_per_px",
+__all__ = ["N_CONTOUR", "ASSIGN_STRIDE", "FOREARM_PART", "Coverage", "contour_samples", "stack_cameras", "mm_per_px",
            "make_coverage", "empty_coverage", "coverage_candidates", "candidate_parts", "assign_contours",
            "coverage_terms", "coverage_residuals"]
 
@@ -33,8 +33,9 @@ N_CONTOUR = 224
 #: Every ``ASSIGN_STRIDE``-th vertex is a candidate for a contour sample's nearest vertex
 #: (neighbouring vertices are a few mm apart, well under the coverage cap).
 ASSIGN_STRIDE = 2
-#: The part number of the forearm stub's candidates (after palm 0, thumb 1, fingers 2-5).
-FOREARM_PART = 6
+#: The part number of the forearm stub's candidates: after the palm (0) and the digits
+#: (1-5, thumb first) of ``HandModel.part``.
+FOREARM_PART = 1 + len(DIGITS)
 
 
 class Coverage(eqx.Module):

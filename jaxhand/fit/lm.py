@@ -30,9 +30,9 @@ import optimistix as optx
 
 from ..errors import FitError
 from ..field import Field
-from ..hand import HandModel, skin
-from .coverage import (N_CONTOUR, Coverage, assign_contours, candidate_parts, contour_samples,  # noqa: F401
-                       coverage_candidates, coverage_residuals, empty_coverage, make_coverage)
+from ..hand import DIGITS, HandModel, skin
+from .coverage import (FOREARM_PART, N_CONTOUR, Coverage, assign_contours, candidate_parts,  # noqa: F401
+                       contour_samples, coverage_candidates, coverage_residuals, empty_coverage, make_coverage)
 from .penalty import inside_rate, outside_distance
 from .pose import DIGIT_DOFS, DISTAL_FLEX, PROXIMAL_FLEX, check_pose, free_dofs
 from .objective import explicit_residuals, residual_args, residuals, residuals_and_jacobian  # noqa: F401
@@ -43,9 +43,10 @@ __all__ = ["solve", "curl_start", "digit_costs", "hypotheses_round", "lm_core", 
            # kept from before the split (their home is jaxhand.fit.coverage / .residuals)
            "residuals", "Coverage", "make_coverage", "contour_samples", "N_CONTOUR"]
 
-#: Parts of the hand model: 0 palm, 1-5 the digits (thumb first), 6 the forearm stub.
-_N_PARTS = 7
-_DIGITS = slice(1, 6)
+#: Parts of the hand model and its coverage candidates: 0 palm, 1-5 the digits (thumb
+#: first), 6 the forearm stub.
+_N_PARTS = FOREARM_PART + 1
+_DIGIT_PARTS = slice(1, 1 + len(DIGITS))
 
 
 def solve(model, field, pose0, prior, cover, settings: LMSettings, max_steps: int):
@@ -123,7 +124,7 @@ def digit_costs(model, field, hp, cover, settings: LMSettings):
     best = jnp.argmin(rc, axis=0)  # (S,) the hypothesis explaining each sample best
     attr = jnp.take_along_axis(owner, best[None], axis=0)[0]
     onehot = jax.nn.one_hot(attr, _N_PARTS, dtype=rc.dtype)  # (S, 7)
-    return (c_out + (rc * rc) @ onehot)[:, _DIGITS]
+    return (c_out + (rc * rc) @ onehot)[:, _DIGIT_PARTS]
 
 
 def curl_start(model, pose0, c):
