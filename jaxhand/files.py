@@ -35,6 +35,9 @@ __all__ = [
 ]
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+#: The process's umask (read once: setting it is the only way to read it).
+_UMASK = os.umask(0o022)
+os.umask(_UMASK)
 
 # --------------------------------------------------------------------------- atomic writes
 
@@ -47,6 +50,8 @@ def write_bytes_atomic(path, data: bytes) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        # mkstemp makes the file 0600; a written file gets the mode the umask gives any new file.
+        os.fchmod(fd, 0o666 & ~_UMASK)
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()

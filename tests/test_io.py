@@ -269,3 +269,12 @@ def test_failure_mid_capture_keeps_old_capture(capture, monkeypatch):
     monkeypatch.undo()
     assert io.read_capture(capture).frames == before
     assert no_temp_files(capture.parent)
+
+
+def test_atomic_files_get_the_ordinary_mode(tmp_path):
+    """A file written through a temporary file has the mode any new file gets (the
+    temporary file's own 0600 does not leak into results people share)."""
+    umask = os.umask(0o022)
+    os.umask(umask)
+    p = files.write_json_atomic(tmp_path / "r.json", {"a": 1})
+    assert (os.stat(p).st_mode & 0o777) == (0o666 & ~umask)

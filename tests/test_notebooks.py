@@ -1,5 +1,6 @@
 """The research notebooks run top to bottom from a fresh kernel at their small defaults
-(any cell error fails), and are stored without outputs.
+(any cell error fails), and are stored with their outputs (figures and tables visible
+without running them; ``python notebooks/run_all.py`` regenerates them).
 
 Their small defaults use the fit tests' levels (7-8) and default method settings, so the
 fitters come from the suite's persistent compilation cache (tests/conftest.py).
@@ -19,14 +20,19 @@ ROOT = Path(__file__).resolve().parent.parent
 NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
 
 
-def test_notebooks_present_and_stored_without_outputs():
+def test_notebooks_present_and_stored_with_outputs():
     names = [p.stem for p in NOTEBOOKS]
     for want in ("01_paper_reproduction", "02_paper_vs_lm", "03_octree_levels"):
         assert want in names
     for p in NOTEBOOKS:
         nb = nbformat.read(p, as_version=4)
         code = [c for c in nb.cells if c.cell_type == "code"]
-        assert not any(c.get("outputs") or c.get("execution_count") for c in code), f"{p.name} has outputs"
+        # Every code cell ran, in order, without an error, and the figures are stored.
+        counts = [c.get("execution_count") for c in code]
+        assert all(isinstance(n, int) for n in counts) and counts == sorted(counts), f"{p.name}: not run in order"
+        outputs = [o for c in code for o in c.get("outputs", [])]
+        assert not [o for o in outputs if o.get("output_type") == "error"], f"{p.name} stores an error"
+        assert any("image/png" in o.get("data", {}) for o in outputs), f"{p.name} stores no figure"
         # The first code cell holds the parameters (small defaults, FULL for a full study).
         assert "parameters" in code[0].metadata.get("tags", []) and "FULL = False" in code[0].source, p.name
 
@@ -34,6 +40,9 @@ def test_notebooks_present_and_stored_without_outputs():
 def _execute(path: Path, workdir: Path):
     """Run a notebook in a fresh kernel; ``None`` or the error text."""
     nb = nbformat.read(path, as_version=4)
+    for c in nb.cells:  # run from scratch, not on top of the stored outputs
+        if c.cell_type == "code":
+            c.outputs, c.execution_count = [], None
     client = nbclient.NotebookClient(nb, timeout=240, kernel_name="python3",
                                      resources={"metadata": {"path": str(workdir)}})
     try:
