@@ -21,6 +21,7 @@ from .geometry import distort
 __all__ = [
     "Camera",
     "project",
+    "project_numpy",
     "look_at",
     "make_camera",
     "paper_rig",
@@ -85,6 +86,18 @@ def project(cam: Camera, points):
     u = K[0, 0] * xd + K[0, 2]
     v = K[1, 1] * yd + K[1, 2]
     return jnp.stack([u, v], axis=-1), z
+
+
+def project_numpy(cam: Camera, points) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`project` in NumPy float64 (no JAX dispatch: for a few thousand points on the
+    host, e.g. rendering a mesh): ``(uv (..., 2), depth (...))``."""
+    P = np.asarray(points, np.float64)
+    xc = P @ np.asarray(cam.R, np.float64).T + np.asarray(cam.t, np.float64)
+    z = xc[..., 2]
+    zs = np.where(np.abs(z) < 1e-6, 1e-6, z)
+    xd, yd = distort(xc[..., 0] / zs, xc[..., 1] / zs, np.asarray(cam.dist, np.float64))
+    K = np.asarray(cam.K, np.float64)
+    return np.stack([K[0, 0] * xd + K[0, 2], K[1, 1] * yd + K[1, 2]], axis=-1), z
 
 
 def _check_camera(name, K, dist, R, t, width, height):

@@ -128,6 +128,8 @@ def scene_mesh(model: HandModel, pose, *, forearm: bool | float = False):
     if forearm:
         length = 260.0 if forearm is True else float(forearm)
         fv, ff = forearm_mesh(model.shape.scale, length)
+        if model.side == "left":
+            ff = ff[:, ::-1]  # the mirror turns the winding (as the left hand model's own faces)
         fw = np.asarray(posed_forearm(model, jnp.asarray(pose, jnp.float32), fv), np.float64)
         faces = np.concatenate([faces, ff + len(verts)])
         verts = np.concatenate([verts, fw])

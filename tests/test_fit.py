@@ -220,7 +220,8 @@ def test_cli_capture_and_errors(tmp_path, capsys):
 def test_explicit_jacobian_equals_autodiff(hand, field7, scene, cams4):
     """The LM's explicit Jacobian (one kinematics pass, analytic skinning Jacobian, the
     forearm stub rigid with the wrist, the outside group whole or truncated to its largest
-    rows) equals forward-mode autodiff of the residuals."""
+    rows, the 2-D silhouette group on or off) equals forward-mode autodiff of the
+    residuals."""
     from jaxhand.fit.common import free_dofs, outside_distance
     from jaxhand.hand import skin
     from jaxhand.fit.objective import ResidualArgs, Weights, residuals, residuals_and_jacobian
@@ -229,19 +230,22 @@ def test_explicit_jacobian_equals_autodiff(hand, field7, scene, cams4):
     rng = np.random.default_rng(3)
     p = jnp.asarray(base_pose()).at[6:].add(jnp.asarray(rng.normal(0, 0.3, 25), jnp.float32))
     p = p.at[0:3].add(jnp.array([4.0, -3.0, 2.0])).at[3:6].add(jnp.array([0.05, -0.1, 0.08]))
-    w = Weights(out=1.0, limit=3.0, cover=0.3, prior=0.05, couple=0.3, extend=0.2)
+    w = Weights(out=1.0, limit=3.0, cover=0.3, prior=0.05, couple=0.3, extend=0.2, sil=0.7)
     args = ResidualArgs(hand, F, p, jnp.asarray(base_pose()), cov, w, jnp.float32(12.0))
     n_out = int(jnp.sum(outside_distance(F, skin(hand, p)) > 0))
     assert n_out > 256  # so the truncated outside group (out_rows=256) drops rows
-    for free, forearm, out_rows in ((free_dofs(True), False, 0), (free_dofs(True), True, 256),
-                                    (free_dofs(False), False, 256), (free_dofs(False), True, 0)):
+    for free, forearm, out_rows, sil_rows in ((free_dofs(True), False, 0, 0), (free_dofs(True), True, 256, 128),
+                                              (free_dofs(False), False, 256, 0), (free_dofs(False), True, 0, 128)):
         x = p[jnp.asarray(free)]
-        kw = dict(free=free, objective="full", forearm=forearm, out_rows=out_rows)
+        kw = dict(free=free, objective="full", forearm=forearm, out_rows=out_rows, sil_rows=sil_rows)
         J_ad = np.asarray(jax.jacfwd(lambda y: residuals(y, args, **kw))(x))
         r, J = residuals_and_jacobian(x, args, **kw)
         np.testing.assert_allclose(np.asarray(r), np.asarray(residuals(x, args, **kw)), atol=1e-3)
         assert np.abs(J_ad).max() > 10.0 and np.count_nonzero(J_ad) > 1000
         np.testing.assert_allclose(np.asarray(J), J_ad, atol=2e-3 * np.abs(J_ad).max())
+        if sil_rows:  # the silhouette rows are there, some are outside a mask, and they move
+            rs = np.asarray(r)[-sil_rows:]
+            assert rs.max() > 1.0 and np.abs(np.asarray(J)[-sil_rows:]).max() > 1.0
 
 
 def test_forearm_in_the_silhouettes(hand, cams4, scene):

@@ -27,22 +27,20 @@ import numpy as np
 from tqdm import tqdm
 
 from ..capture import read_capture
-from ..carve import carve
 from ..config import load_config
 from ..errors import JaxhandError
-from ..field import build_field
 from ..files import write_json_atomic
-from ..hand import DOF_NAMES, TIP_NAMES, default_hand, export_mesh, fingertips, joint_positions
+from ..hand import DOF_NAMES, TIP_NAMES, default_hand, export_mesh, fingertips, joint_positions, mirror_hand
 from ..hand.profile import load_profile, save_profile
 from ..sim import base_pose, default_scene, named_pose, render_silhouettes
 from ..truth import pose_from_dict, pose_to_dict
 from ..viz import save_overlay
-from .api import fit_frame
-from .coverage import make_coverage
-from .init import init_from_voxels
+from .api import fit_frame, hands_for
+from .init import locate
+from .quality import assess
 from .pose import FINGER_DOFS
 from .result import pose_errors
-from .settings import METHODS, OBJECTIVES, SEGMENT_MODES, TrackSettings
+from .settings import METHODS, OBJECTIVES, SEGMENT_MODES, SIDES, TrackSettings
 from .shape import ShapeSettings, calibrate_shape, describe
 from .track import track
 
@@ -66,6 +64,10 @@ def _parse(argv):
     ap.add_argument("--iterations", type=int, default=None, help="iteration cap of the method")
     ap.add_argument("--free-wrist", action="store_true", help="fit the wrist's 6 DOF too (default on "
                     "captures without --init; off on the default scene, where the base is known)")
+    ap.add_argument("--side", choices=SIDES, default=None,
+                    help="the hand's side: right, left, or auto (fit both, keep the one whose silhouettes "
+                    "agree better with the masks). Default: the --hand profile's side; else auto on captures "
+                    "without --init, right otherwise")
     ap.add_argument("--save-mesh", action="store_true", help="write the fitted hand as <frame>.ply")
     ap.add_argument("--overlay", action="store_true", help="write <frame>_overlay.png (model outline over each view)")
     ap.add_argument("--track", action="store_true", help="fit the frames in order, each warm-started "
@@ -123,6 +125,9 @@ def _run(args) -> int:
     cfg = load_config(args.config)
     fs = _fit_settings(args, cfg.fit)
     model = load_profile(args.hand).model() if args.hand else default_hand()
+    # The side: as asked; else a profile's own; else found (both fitted) where nothing is known.
+    side = args.side or (None if args.hand else ("auto" if args.capture and args.init is None else fs.side))
+    fs = dataclasses.replace(fs, side=side)
     out = Path(args.out)
     if args.capture:
         model, cams, frames, load, known_base, source, fs = _capture_source(args, model, fs)
@@ -134,7 +139,8 @@ def _run(args) -> int:
     if not args.quiet:
         print(f"jaxhand.fit: {source}; method {fs.method}"
               f"{' (' + fs.lm.objective + ' objective)' if fs.method == 'lm' else ''}, level {fs.level} "
-              f"({fs.size / 2 ** fs.level:g} mm voxels), {len(cams)} views, {len(frames)} frame(s)")
+              f"({fs.size / 2 ** fs.level:g} mm voxels), {len(cams)} views, {len(frames)} frame(s), "
+              f"{'both sides tried' if fs.side == 'auto' else (fs.side or model.side) + ' hand'}")
     job = _Job(model, cams, frames, load, init, fs, out, known_base)
     if args.calibrate_shape:
         return _run_calibrate(args, job)
@@ -205,12 +211,15 @@ def _read_init(path):
 
 
 def _start_pose(args, job: _Job, masks):
-    """A frame's start: ``--init``, else the scene's known base, else from the voxels."""
+    """A run's start: ``(hand model, pose)``: ``--init``, else the scene's known base,
+    else found from the frame (:func:`jaxhand.fit.init.locate`: the hand base, and the side
+    when it is ``auto``)."""
     if job.init is not None:
-        return job.init
+        return hands_for(job.fs, job.model)[0], job.init
     if not args.capture:
-        return base_pose()
-    return _init_capture(job.model, masks, job.cams, job.fs)
+        return hands_for(job.fs, job.model)[0], base_pose()
+    best = locate(masks, job.cams, job.fs, hands_for(job.fs, job.model))[0]
+    return best.model, best.pose
 
 
 def _run_frames(args, job: _Job) -> int:
@@ -219,19 +228,21 @@ def _run_frames(args, job: _Job) -> int:
     rows = []
     for fr in job.frames:
         masks, truth, t_sil = job.load(fr)
-        start = _start_pose(args, job, masks)
+        # The start: --init or the scene's base; on a capture without --init fit_frame finds it.
+        start = job.init if job.init is not None else (None if args.capture else base_pose())
         if not rows:
             # Warm-up: the first call compiles; report steady-state times, compile apart.
             t0 = time.perf_counter()
             fit_frame(masks, cams, start, fs, model=model)
             compile_s = time.perf_counter() - t0
         res, vm = fit_frame(masks, cams, start, fs, model=model, time_silhouettes_ms=t_sil)
-        doc = _result_doc(model, res, truth, fr, fs)
+        hand = model if res.side == model.side else mirror_hand(model)
+        doc = _result_doc(hand, res, truth, fr, fs)
         write_json_atomic(out / f"{fr}.json", doc)
         if args.save_mesh:
-            export_mesh(model, np.asarray(res.pose), out / f"{fr}.ply")
+            export_mesh(hand, np.asarray(res.pose), out / f"{fr}.ply")
         if args.overlay:
-            save_overlay(out / f"{fr}_overlay.png", model, np.asarray(res.pose), masks, cams)
+            save_overlay(out / f"{fr}_overlay.png", hand, np.asarray(res.pose), masks, cams)
         rows.append(doc)
         if bar is not None:
             bar.update(1)
@@ -245,22 +256,23 @@ def _run_frames(args, job: _Job) -> int:
     if not args.quiet:
         print(f"first frame with compilation: {compile_s:.1f} s (times above are after warm-up)")
         print(f"wrote {len(rows)} result file(s) to {out}/")
-    return 0 if all(d["ok"] for d in rows) else 1
+        bad = [d["frame"] for d in rows if d["quality"]["flag"] != "good"]
+        if bad:
+            print(f"{len(bad)} frame(s) not explained well (quality doubtful or failed): {bad[:10]}")
+    return 0 if all(d["ok"] and d["quality"]["flag"] != "failed" for d in rows) else 1
 
 
 def _run_track(args, job: _Job) -> int:
     model, fs, frames = job.model, job.fs, job.frames
-    truths = {}
+    truths, masks = {}, {}
 
     def gen():
         for fr in frames:
             m, t, t_sil = job.load(fr)
-            truths[fr] = t
+            truths[fr], masks[fr] = t, m
             yield fr, m, t_sil
 
-    init = job.init
-    if init is None:
-        init = _start_pose(args, job, job.load(frames[0])[0] if args.capture else None)
+    model, init = _start_pose(args, job, job.load(frames[0])[0] if args.capture else None)
     bar = None if args.quiet else tqdm(total=len(frames), unit="frame")
     stamps = []
 
@@ -277,7 +289,10 @@ def _run_track(args, job: _Job) -> int:
         bar.close()
     errs = []
     for f in results:
-        doc = _result_doc(model, f.result, truths.get(f.name), f.name, fs)
+        # The quality report, after the run (its rendering is not part of the tracking rate).
+        q = assess(model, np.asarray(f.result.pose), masks.pop(f.name), job.cams, ok=bool(f.result.ok),
+                   thresholds=fs.quality)
+        doc = _result_doc(model, dataclasses.replace(f.result, quality=q), truths.get(f.name), f.name, fs)
         doc["reinitialised"] = f.reinitialised
         doc["lost_reason"] = f.reason
         if "errors" in doc:
@@ -302,8 +317,9 @@ def _run_calibrate(args, job: _Job) -> int:
         m, t, _ = job.load(fr)
         masks.append(m)
         truths.append(t)
-        starts.append(_start_pose(args, job, m))
-    res = calibrate_shape(masks, job.cams, np.stack(starts), side=job.model.side, fit_settings=job.fs,
+        model, pose = _start_pose(args, job, m)
+        starts.append(pose)
+    res = calibrate_shape(masks, job.cams, np.stack(starts), side=model.side, fit_settings=job.fs,
                           center=job.fs.center,
                           settings=ShapeSettings(segments=args.segments, free_wrist=not job.known_base),
                           notes={"capture": str(args.capture or "built-in scene"), "frame_names": list(job.frames)})
@@ -319,12 +335,6 @@ def _run_calibrate(args, job: _Job) -> int:
     return 0
 
 
-def _init_capture(model, masks, cams, fs):
-    vm = carve(masks, cams, level=min(fs.level, 6), center=fs.center, size=fs.size)
-    field = build_field(vm)
-    return init_from_voxels(vm, model, field, fs.lm, coverage=make_coverage(masks, cams, fs.center))
-
-
 def _result_doc(model, res, truth, frame, fs) -> dict:
     pose = np.asarray(res.pose, np.float64)
     tips = np.asarray(fingertips(model, jnp.asarray(pose, jnp.float32)), np.float64)
@@ -337,6 +347,7 @@ def _result_doc(model, res, truth, frame, fs) -> dict:
         "pose": pose_to_dict(pose), "pose_units": {"angles": "deg", "lengths": "mm"},
         "fingertips_mm": {n: tips[i].round(3).tolist() for i, n in enumerate(TIP_NAMES)},
         "joints_mm": {n: joints[i].round(3).tolist() for i, n in enumerate(model.bone_names)},
+        "side": model.side, "quality": res.quality.to_dict() if res.quality is not None else None,
         "inside_rate": float(res.inside_rate), "iterations": it,
         "time_ms": {k: round(float(v), 3) for k, v in res.time_ms.items()},
         "trace": {"cost": np.asarray(res.trace_cost)[: it + 1].round(5).tolist(),
@@ -354,12 +365,15 @@ def _result_doc(model, res, truth, frame, fs) -> dict:
 
 def _print_row(d):
     t = d["time_ms"]
-    s = (f"  {d['frame']}: {d['method']:5s} {d['status']:9s} it {d['iterations']:3d}  inside {d['inside_rate']:.3f}  "
-         f"silhouettes {t['silhouettes']:.1f} ms  carve {t['carve']:.1f} ms  field {t['field']:.1f} ms  "
-         f"fit {t['fit']:.1f} ms  total {t['total']:.1f} ms")
+    q = d["quality"]
+    s = (f"  {d['frame']}: {d['method']:5s} {d['status']:9s} it {d['iterations']:3d}  {d['side']:5s} "
+         f"quality {q['flag']:8s} (IoU {q['iou_mean']:.3f}, worst view {q['iou_min']:.3f})  "
+         f"inside {d['inside_rate']:.3f}  "
+         + (f"init {t['init']:.0f} ms  " if t.get("init") else "")
+         + f"carve {t['carve']:.1f} ms  field {t['field']:.1f} ms  fit {t['fit']:.1f} ms  total {t['total']:.1f} ms")
     if "errors" in d:
         e = d["errors"]
-        s += f"  | error mean {e['mean_deg']:.2f} deg, max {e['max_deg']:.2f} deg, fingertips {e['fingertips_mm']:.2f} mm"
+        s += f"\n      error mean {e['mean_deg']:.2f} deg, max {e['max_deg']:.2f} deg, fingertips {e['fingertips_mm']:.2f} mm"
     print(s)
 
 

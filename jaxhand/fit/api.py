@@ -1,7 +1,8 @@
 """One frame end to end: masks -> carve -> field -> fit, with per-stage timings.
 
 What it holds: :func:`fit_frame` (what the CLI and the shape calibration's pose refits
-call for one frame), :func:`carve_and_field` (the carve and field stages, timed; the
+call for one frame: with a start pose, or finding the hand base and side itself, and
+always with the quality report), :func:`hands_for` (the model(s) of a side setting), :func:`carve_and_field` (the carve and field stages, timed; the
 tracker calls it per frame) and :func:`hand_centre` (where a field's crop is centred).
 Compiled functions are cached by shape and settings, so fitting many frames of one rig
 compiles once. The settings (:class:`FitSettings`, ``METHODS``) are in
@@ -22,15 +23,17 @@ import numpy as np
 from ..camera import Camera
 from ..carve import carve
 from ..field import build_field
-from ..hand import HandModel, default_hand, skin
+from ..hand import HandModel, default_hand, mirror_hand, skin
 from .coverage import make_coverage
+from .init import locate
 from .lm import fit_lm
 from .paper import fit_paper
 from .pose import check_pose
+from .quality import assess
 from .result import FitResult
 from .settings import METHODS, FitSettings, needs_coverage
 
-__all__ = ["FitSettings", "fit_frame", "carve_and_field", "hand_centre", "METHODS", "elapsed_ms"]
+__all__ = ["FitSettings", "fit_frame", "hands_for", "carve_and_field", "hand_centre", "METHODS", "elapsed_ms"]
 
 
 @jax.jit
@@ -60,27 +63,75 @@ def carve_and_field(masks, cameras: Sequence[Camera], settings: FitSettings, *, 
     return vm, field, {"carve": t_carve, "field": elapsed_ms(t0)}
 
 
-def fit_frame(masks, cameras: Sequence[Camera], init_pose, settings: FitSettings = FitSettings(), *,
-              model: HandModel | None = None, time_silhouettes_ms: float = 0.0) -> tuple[FitResult, object]:
-    """Fit one frame: carve ``masks`` (N, H, W), build the field, run the method from
-    ``init_pose`` (31,). Returns ``(result, voxel_model)``; ``result.time_ms`` holds
-    ``silhouettes``, ``carve``, ``field``, ``fit`` and ``total`` in ms.
+def hands_for(settings: FitSettings, model: HandModel | None = None) -> list[HandModel]:
+    """The hand model(s) a fit tries: ``model`` (default: the default right hand) on the side
+    ``settings.side`` asks for (mirrored when the model is of the other side; ``None``: as it
+    is), or the model and its mirror image for ``"auto"``."""
+    base = model or default_hand()
+    if settings.side == "auto":
+        return [base, mirror_hand(base)]
+    return [base if settings.side in (None, base.side) else mirror_hand(base)]
 
-    A fit that ends with NaN is returned flagged (``ok`` false, status ``nan``), never
-    silently; an unusable frame (empty masks, hand outside the workspace) raises a
-    :class:`jaxhand.JaxhandError`.
+
+_FLAG_RANK = {"good": 0, "doubtful": 1, "failed": 2}
+
+
+def _better(a: FitResult, b: FitResult | None) -> bool:
+    """Whether ``a`` explains the silhouettes better than ``b`` (flag first, then mean IoU)."""
+    if b is None:
+        return True
+    qa, qb = a.quality, b.quality
+    return (_FLAG_RANK[qa.flag], -qa.iou_mean) < (_FLAG_RANK[qb.flag], -qb.iou_mean)
+
+
+def fit_frame(masks, cameras: Sequence[Camera], init_pose=None, settings: FitSettings = FitSettings(), *,
+              model: HandModel | None = None, time_silhouettes_ms: float = 0.0) -> tuple[FitResult, object]:
+    """Fit one frame: carve ``masks`` (N, H, W), build the field, run the method, and say how
+    far the result can be trusted. Returns ``(result, voxel_model)``; ``result.time_ms``
+    holds ``silhouettes``, ``init``, ``carve``, ``field``, ``fit``, ``quality`` and ``total``
+    in ms; ``result.quality`` the :class:`jaxhand.fit.quality.Quality` (per-view IoU, the
+    flag); ``result.side`` the side fitted.
+
+    ``init_pose`` (31,): the start (its wrist is kept when the settings freeze it); ``None``:
+    the hand base is unknown, :func:`jaxhand.fit.init.locate` finds it (and the wrist is
+    fitted). ``settings.side``: the model's side, or ``"auto"``: both sides are fitted and
+    the one whose silhouettes agree better with the masks is kept. ``model``: the hand (e.g.
+    a profile's; mirrored for the other side), default the default hand.
+
+    A fit that ends with NaN is returned flagged (``ok`` false, status ``nan``, quality
+    ``failed``), never silently; an unusable frame (empty masks, hand outside the
+    workspace) raises a :class:`jaxhand.JaxhandError`.
     """
-    model = model or default_hand()
-    p0 = check_pose(init_pose, "init_pose")
     masks = np.asarray(masks)
-    vm, field, t = carve_and_field(masks, cameras, settings, center=hand_centre(model, p0))
+    hands = hands_for(settings, model)
     t0 = time.perf_counter()
-    if settings.method == "paper":
-        res = fit_paper(model, field, p0, settings.paper)
+    if init_pose is None:
+        starts = [(c.model, c.pose) for c in locate(masks, cameras, settings, hands)]
+        settings = dataclasses.replace(settings, lm=dataclasses.replace(settings.lm, freeze_wrist=False),
+                                       paper=dataclasses.replace(settings.paper, freeze_wrist=False))
     else:
-        cov = make_coverage(masks, cameras, settings.center) if needs_coverage("lm", settings.lm) else None
-        res = fit_lm(model, field, p0, settings.lm, coverage=cov)
-    jax.block_until_ready(res.pose)
-    times = {"silhouettes": float(time_silhouettes_ms), **t, "fit": elapsed_ms(t0)}
+        p0 = check_pose(init_pose, "init_pose")
+        starts = [(h, p0) for h in hands]
+    t_init = elapsed_ms(t0) if init_pose is None else 0.0
+    vm, field, t = carve_and_field(masks, cameras, settings, center=hand_centre(starts[0][0], jnp.asarray(starts[0][1])))
+    cov = make_coverage(masks, cameras, settings.center) if (
+        settings.method == "lm" and needs_coverage("lm", settings.lm)) else None
+    best = None
+    t_fit = t_quality = 0.0
+    for hand, p0 in starts:
+        t0 = time.perf_counter()
+        if settings.method == "paper":
+            res = fit_paper(hand, field, p0, settings.paper)
+        else:
+            res = fit_lm(hand, field, p0, settings.lm, coverage=cov)
+        jax.block_until_ready(res.pose)
+        t_fit += elapsed_ms(t0)
+        t0 = time.perf_counter()
+        q = assess(hand, np.asarray(res.pose), masks, cameras, ok=bool(res.ok), thresholds=settings.quality)
+        t_quality += elapsed_ms(t0)
+        res = dataclasses.replace(res, quality=q, side=hand.side)
+        if _better(res, best):
+            best = res
+    times = {"silhouettes": float(time_silhouettes_ms), "init": t_init, **t, "fit": t_fit, "quality": t_quality}
     times["total"] = sum(times.values())
-    return dataclasses.replace(res, time_ms=times), vm
+    return dataclasses.replace(best, time_ms=times), vm

@@ -25,7 +25,8 @@ from ..hand import DIGITS, HandModel
 from ..hand.forearm import forearm_points, posed_forearm
 
 __all__ = ["N_CONTOUR", "ASSIGN_STRIDE", "FOREARM_PART", "Coverage", "contour_samples", "stack_cameras", "mm_per_px",
-           "make_coverage", "empty_coverage", "coverage_candidates", "candidate_parts", "assign_contours",
+           "outside_distance_image", "make_coverage", "empty_coverage", "image_value_and_grad", "project_rows",
+           "project_views", "coverage_candidates", "candidate_parts", "assign_contours", "assign_projected",
            "coverage_terms", "coverage_residuals"]
 
 #: Silhouette contour samples per view in the coverage term (static).
@@ -39,9 +40,11 @@ FOREARM_PART = 1 + len(DIGITS)
 
 
 class Coverage(eqx.Module):
-    """What the coverage term needs: the stacked cameras and, per view, ``N_CONTOUR``
-    points (px) sampled evenly along the silhouette's contours, and the mm per px at the
-    workspace (to express the residual in mm)."""
+    """What the silhouette terms need: the stacked cameras and, per view, ``N_CONTOUR``
+    points (px) sampled evenly along the silhouette's contours, the mm per px at the
+    workspace (to express residuals in mm) and ``outside`` (N, H, W): per pixel centre the
+    distance (px) to the nearest hand pixel centre less half a pixel, 0 on the hand (the
+    2-D outside distance of a projected point, bilinear between pixel centres)."""
 
     K: jnp.ndarray  # (N, 3, 3)
     dist: jnp.ndarray  # (N, 5)
@@ -49,6 +52,7 @@ class Coverage(eqx.Module):
     t: jnp.ndarray  # (N, 3)
     points: jnp.ndarray  # (N, N_CONTOUR, 2)
     mm_per_px: jnp.ndarray  # (N,)
+    outside: jnp.ndarray  # (N, H, W)
 
 
 def contour_samples(mask, n: int = N_CONTOUR) -> np.ndarray:
@@ -76,17 +80,63 @@ def mm_per_px(cameras, center) -> jnp.ndarray:
     return jnp.asarray(out, jnp.float32)
 
 
+def outside_distance_image(mask) -> np.ndarray:
+    """(H, W) float32: per pixel centre the distance (px) to the nearest hand pixel centre
+    less half a pixel, 0 on the hand: a point on the outline between a hand and a
+    background pixel reads 0."""
+    m = np.asarray(mask) > 0
+    d = cv2.distanceTransform((~m).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    return np.maximum(d - 0.5, 0.0).astype(np.float32)
+
+
 def make_coverage(masks, cameras, center=(0.0, 0.0, 0.0)) -> Coverage:
-    """Build the coverage data of one frame from its masks (N, H, W) and cameras."""
+    """Build the silhouette data of one frame from its masks (N, H, W) and cameras."""
     pts = np.stack([contour_samples(m) for m in masks])
-    return Coverage(*stack_cameras(cameras), jnp.asarray(pts), mm_per_px(cameras, center))
+    dt = np.stack([outside_distance_image(m) for m in masks])
+    return Coverage(*stack_cameras(cameras), jnp.asarray(pts), mm_per_px(cameras, center), jnp.asarray(dt))
 
 
 def empty_coverage(n_views: int = 1) -> Coverage:
     """Placeholder coverage data of the right structure, for fits that do not use it."""
     z = jnp.zeros
     return Coverage(jnp.tile(jnp.eye(3), (n_views, 1, 1)), z((n_views, 5)), jnp.tile(jnp.eye(3), (n_views, 1, 1)),
-                    z((n_views, 3)).at[:, 2].set(1000.0), z((n_views, N_CONTOUR, 2)), jnp.ones(n_views))
+                    z((n_views, 3)).at[:, 2].set(1000.0), z((n_views, N_CONTOUR, 2)), jnp.ones(n_views),
+                    z((n_views, 2, 2)))
+
+
+def image_value_and_grad(imgs, view, uv):
+    """Bilinear value (...,) of the images ``imgs`` (N, H, W) at pixel coordinates ``uv``
+    (..., 2) (x, y; pixel centres at integers, clamped to the image), each point in its view
+    ``view`` (...,) int, and the gradient d/d(u, v) (..., 2) (0 across the clamp)."""
+    _, H, W = imgs.shape
+    x = jnp.clip(uv[..., 0], 0.0, W - 1.0)
+    y = jnp.clip(uv[..., 1], 0.0, H - 1.0)
+    x0 = jnp.clip(jnp.floor(x), 0, W - 2).astype(jnp.int32)
+    y0 = jnp.clip(jnp.floor(y), 0, H - 2).astype(jnp.int32)
+    fx, fy = x - x0, y - y0
+    a, b = imgs[view, y0, x0], imgs[view, y0, x0 + 1]
+    c, d = imgs[view, y0 + 1, x0], imgs[view, y0 + 1, x0 + 1]
+    top, bot = a + (b - a) * fx, c + (d - c) * fx
+    inside = (uv[..., 0] >= 0.0) & (uv[..., 0] <= W - 1.0) & (uv[..., 1] >= 0.0) & (uv[..., 1] <= H - 1.0)
+    gx = ((b - a) * (1 - fy) + (d - c) * fy) * inside
+    gy = (bot - top) * inside
+    return top + (bot - top) * fy, jnp.stack([gx, gy], -1)
+
+
+def project_rows(cov: Coverage, view, pts):
+    """Pixels (R, 2) of points ``pts`` (R, 3), each in its own view ``view`` (R,), and their
+    Jacobians d uv / d p (R, 2, 3)."""
+    def one(i, P):
+        cam = Camera(cov.K[i], cov.dist[i], cov.R[i], cov.t[i])
+        f = lambda q: project(cam, q)[0]  # noqa: E731
+        return f(P), jax.jacfwd(f)(P)
+
+    return jax.vmap(one)(view, pts)
+
+
+def project_views(cov: Coverage, v):
+    """Pixels (N, C, 2) of points ``v`` (C, 3) in every view."""
+    return _project_views(cov, v)
 
 
 def _project_views(cov: Coverage, v):
@@ -130,7 +180,12 @@ def assign_contours(cov: Coverage, cand):
     holds the nearest candidate (the first of those within ¼ px² of the nearest). XLA's
     CPU argmin (a variadic reduction) is ~5x slower; the layout (N, C, K) reduces over
     the middle axis, vectorised along the samples."""
-    uv = _project_views(cov, cand)  # (N, C, 2)
+    return assign_projected(cov, _project_views(cov, cand))
+
+
+def assign_projected(cov: Coverage, uv):
+    """:func:`assign_contours` of candidates already projected into every view, ``uv``
+    (N, C, 2)."""
     p = cov.points
     d2 = (p[:, None, :, 0] - uv[:, :, None, 0]) ** 2 + (p[:, None, :, 1] - uv[:, :, None, 1]) ** 2
     n = d2.shape[1]

@@ -1,25 +1,46 @@
-"""Start poses for a capture whose hand base is unknown.
+"""Start poses for a frame whose hand base (and side) is unknown.
 
-What it holds: :func:`pca_hypotheses` (principal axes of the voxel model give the hand's
-long axis and palm normal up to sign: four flat-hand starts) and
-:func:`init_from_voxels` (each refined by a short LM solve with the wrist free; the
-lowest cost wins). It does not fit the fingers (that is :func:`jaxhand.fit.lm.fit_lm`'s
-full solve from the start it returns).
+The voxel model's principal axes give the hand's long axis up to sign; the palm normal is
+not reliable (a fist or a hand seen edge-on has no flat side), so the starts are flat hands
+along both directions of the long axis, each turned about it in ``turns`` steps, open and
+half-closed (:func:`start_hypotheses`: 16 starts by default, both palm normals and both
+edge-on orientations among them). Every start is refined by a short LM solve with the wrist free,
+all in one batch (:func:`refine_starts`), and scored by how well the model's silhouettes
+then agree with the masks in every view (the mean IoU of :func:`jaxhand.fit.quality.assess`),
+not by the voxel cost: a hand turned end for end or mirrored can lie inside the hull as well
+as the right one, but it does not draw the right silhouettes. :func:`locate` does this for
+each candidate side.
+
+What it holds: :func:`pca_hypotheses` (the older four PCA starts), :func:`start_hypotheses`,
+:func:`refine_starts`, :func:`locate`, and :func:`init_from_voxels` (the best PCA start by
+voxel cost, kept for callers without masks). It does not fit the fingers (that is
+:func:`jaxhand.fit.api.fit_frame`'s full solve from the start it returns).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
+import math
+from typing import NamedTuple, Sequence
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
+from ..camera import Camera
+from ..carve import carve
 from ..errors import FitError
-from ..geometry import matrix_to_rotvec
+from ..field import build_field
+from ..geometry import matrix_to_rotvec, rotation_about
 from ..hand import N_DOF, HandModel
-from .lm import fit_lm
+from .coverage import make_coverage
+from .lm import curl_start, fit_lm, solve
 from .pose import WRIST_R, WRIST_T
+from .quality import Quality, assess
+from .settings import FitSettings, LMSettings
 
-__all__ = ["pca_hypotheses", "init_from_voxels"]
+__all__ = ["pca_hypotheses", "start_hypotheses", "refine_starts", "Located", "locate", "init_from_voxels"]
 
 #: Centre of the flat hand's volume in the hand frame (mm), for placing the wrist.
 _HAND_CENTROID = np.array([85.0, 8.0, -4.0])
@@ -27,30 +48,99 @@ _HAND_CENTROID = np.array([85.0, 8.0, -4.0])
 _INIT_STEPS = 15
 
 
-def pca_hypotheses(vm, model: HandModel) -> np.ndarray:
-    """Four start poses (4, 31): flat fingers, wrist placed so the hand's long axis and
-    palm normal follow the voxel model's first and last principal axes (both signs)."""
+def _principal_axes(vm):
+    """Centroid (3,) and principal axes (3, 3) (columns, largest variance first) of a voxel
+    model's voxel centres."""
     X = np.asarray(vm.centers(), np.float64)
     if len(X) < 10:
         raise FitError("cannot initialise from the voxel model: it has fewer than 10 voxels")
     c = X.mean(0)
-    w, V = np.linalg.eigh(np.cov((X - c).T))
-    e1, e3 = V[:, 2], V[:, 0]
-    scale = model.shape.scale
+    _, V = np.linalg.eigh(np.cov((X - c).T))
+    return c, V[:, ::-1]
+
+
+def _flat_start(R, c, model: HandModel) -> np.ndarray:
+    """The flat hand (31,) whose hand frame has the axes ``R`` (columns: distal, radial,
+    dorsal) and whose volume is centred at ``c``. (For a left hand the mirror acts in the
+    hand frame, world = R M x, so the same R puts its distal axis and palm normal along x
+    and z.)"""
+    p = np.zeros(N_DOF, np.float32)
+    p[WRIST_R] = matrix_to_rotvec(R)
+    p[WRIST_T] = c - R @ (_HAND_CENTROID * model.shape.scale)
+    return p
+
+
+def pca_hypotheses(vm, model: HandModel) -> np.ndarray:
+    """Four start poses (4, 31): flat fingers, wrist placed so the hand's long axis and
+    palm normal follow the voxel model's first and last principal axes (both signs)."""
+    c, V = _principal_axes(vm)
     out = []
     for s1 in (1.0, -1.0):
         for s3 in (1.0, -1.0):
-            x = s1 * e1
-            z = s3 * e3
-            y = np.cross(z, x)
-            R = np.stack([x, y, z], axis=1)
-            # (For a left hand the mirror acts in the hand frame, world = R M x, so the
-            # same R puts its distal axis and palm normal along x and z.)
-            p = np.zeros(N_DOF, np.float32)
-            p[WRIST_R] = matrix_to_rotvec(R)
-            p[WRIST_T] = c - R @ (_HAND_CENTROID * scale)
-            out.append(p)
+            x, z = s1 * V[:, 0], s3 * V[:, 2]
+            out.append(_flat_start(np.stack([x, np.cross(z, x), z], axis=1), c, model))
     return np.stack(out).astype(np.float32)
+
+
+def start_hypotheses(vm, model: HandModel, *, turns: int = 4, curls=(0.0,)) -> np.ndarray:
+    """``2 * turns * len(curls)`` starts (K, 31): the hand's distal axis along either
+    direction of the voxel model's long axis, turned about it by ``k * 360° / turns``, the
+    volume centred on the voxels' centroid, every flexion moved by each curl fraction of its
+    upper limit (:func:`jaxhand.fit.lm.curl_start`)."""
+    c, V = _principal_axes(vm)
+    out = []
+    for s1 in (1.0, -1.0):
+        x = s1 * V[:, 0]
+        R0 = np.stack([x, np.cross(V[:, 2], x), V[:, 2]], axis=1)
+        for k in range(turns):
+            flat = jnp.asarray(_flat_start(rotation_about(x, 2.0 * math.pi * k / turns) @ R0, c, model))
+            out += [np.asarray(curl_start(model, flat, float(a))) for a in curls]
+    return np.stack(out).astype(np.float32)
+
+
+@functools.partial(jax.jit, static_argnames=("settings",))
+def refine_starts(model, field, starts, cover, settings: LMSettings):
+    """Every start (K, 31) refined by ``settings.max_steps`` LM steps in one batch:
+    ``(poses (K, 31), costs (K,))``. ``settings`` should free the wrist."""
+    def one_start(p0):
+        pose, _, tc, _, _ = solve(model, field, p0, p0, cover, settings, settings.max_steps)
+        return pose, tc[-1]
+
+    return jax.vmap(one_start)(starts)
+
+
+class Located(NamedTuple):
+    """A candidate start of :func:`locate`: the hand ``model`` (its side), the start
+    ``pose`` (31,), its :class:`jaxhand.fit.quality.Quality` after the short solve, and the
+    mean IoU of every start tried for that model (K,)."""
+
+    model: HandModel
+    pose: np.ndarray
+    quality: Quality
+    scores: np.ndarray
+
+
+def locate(masks, cameras: Sequence[Camera], settings: FitSettings, models: Sequence[HandModel]) -> list:
+    """The best starts over every hand model (one per candidate side), best first, at most
+    ``settings.init.keep``: carve at ``settings.init.level``, refine
+    :func:`start_hypotheses` by a short solve with the wrist free, score each by its
+    silhouettes' mean IoU with ``masks``."""
+    ini = settings.init
+    vm = carve(np.asarray(masks), cameras, level=min(settings.level, ini.level), center=settings.center,
+               size=settings.size)
+    field = build_field(vm)
+    cover = make_coverage(masks, cameras, settings.center)
+    lm = dataclasses.replace(settings.lm, freeze_wrist=False, max_steps=ini.steps, starts=((0.0, 0.0),), refine=())
+    out = []
+    for model in models:
+        starts = start_hypotheses(vm, model, turns=ini.turns, curls=ini.curls)
+        poses, costs = refine_starts(model, field, jnp.asarray(starts), cover, lm)
+        poses, costs = np.asarray(poses), np.asarray(costs)
+        qs = [assess(model, p, masks, cameras, ok=bool(np.isfinite(c)), thresholds=settings.quality)
+              for p, c in zip(poses, costs)]
+        scores = np.array([q.iou_mean for q in qs])
+        out += [Located(model, poses[k], qs[k], scores) for k in range(len(qs))]
+    return sorted(out, key=lambda c: -c.quality.iou_mean)[: ini.keep]
 
 
 def init_from_voxels(vm, model: HandModel, field, lm_settings, coverage=None) -> np.ndarray:

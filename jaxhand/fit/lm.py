@@ -54,7 +54,7 @@ def solve(model, field, pose0, prior, cover, settings: LMSettings, max_steps: in
     toward ``prior`` (31,). Returns ``(pose, trace_pose (max_steps + 1, 31), trace_cost
     (max_steps + 1,), iterations, done)``. Traceable (no jit of its own)."""
     free = free_dofs(settings.freeze_wrist)
-    res = explicit_residuals(free, settings.objective, settings.forearm, settings.out_rows)
+    res = explicit_residuals(free, settings.objective, settings.forearm, settings.out_rows, settings.sil_rows)
 
     def fn(x, a):
         return res(x, a), None

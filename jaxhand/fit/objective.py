@@ -18,7 +18,11 @@ order:
   real fingers, which removes the "bent at the wrong joint" minima a hull allows;
 * extension: ``w.extend * relu(-θ)`` in degrees for the finger MP/PIP/DIP flexions: a
   straight finger seen from the side lies in front of or behind the others, so a small
-  zig-zag (MP back, PIP forward) explains the silhouettes as well; this picks straight.
+  zig-zag (MP back, PIP forward) explains the silhouettes as well; this picks straight;
+* silhouette (``sil_rows`` > 0): ``w.sil`` times the 2-D distance (mm at the workspace)
+  by which a hand vertex projects outside a mask, the largest ``sil_rows`` over every
+  view: the outside group measured on the pixels themselves, exact where the voxel hull
+  is one voxel coarse (a finger next to another, a fist's fat hull).
 
 What it holds: :class:`Weights` (traced), :class:`ResidualArgs`, :func:`residual_args`,
 the pose terms as values with their Jacobians (:func:`limit_term`, :func:`prior_term`,
@@ -42,7 +46,8 @@ from ..field import Field, field_value_and_grad
 from ..hand import HandModel, forward_kinematics
 from ..hand.model import blend_vertices, skin_pose_jacobian
 from ..hand.skeleton import N_DOF
-from .coverage import ASSIGN_STRIDE, Coverage, assign_contours, coverage_candidates, coverage_terms
+from .coverage import (ASSIGN_STRIDE, Coverage, assign_projected, coverage_candidates, coverage_terms,
+                       image_value_and_grad, project_rows, project_views)
 from .pose import DIP_DOFS, FINGER_DOFS, FINGER_SLICE, FLEX_DOFS, PIP_DOFS
 from .settings import LMSettings
 
@@ -56,7 +61,7 @@ DEG = 180.0 / math.pi
 class Weights(eqx.Module):
     """The residual groups' weights (traced scalars: a new weight does not recompile):
     ``out`` (per mm), ``limit``, ``cover`` (per mm), ``prior``, ``couple``, ``extend``
-    (per degree). See the module for the groups."""
+    (per degree), ``sil`` (per mm). See the module for the groups."""
 
     out: jnp.ndarray
     limit: jnp.ndarray
@@ -64,16 +69,17 @@ class Weights(eqx.Module):
     prior: jnp.ndarray
     couple: jnp.ndarray
     extend: jnp.ndarray
+    sil: jnp.ndarray
 
-    def __init__(self, out, limit, cover, prior, couple, extend):
+    def __init__(self, out, limit, cover, prior, couple, extend, sil=0.0):
         f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
         self.out, self.limit, self.cover = f(out), f(limit), f(cover)
-        self.prior, self.couple, self.extend = f(prior), f(couple), f(extend)
+        self.prior, self.couple, self.extend, self.sil = f(prior), f(couple), f(extend), f(sil)
 
     @classmethod
     def of(cls, s: LMSettings) -> "Weights":
         """The weights of :class:`LMSettings` ``s``."""
-        return cls(s.w_out, s.w_limit, s.w_cover, s.w_prior, s.w_couple, s.w_extend)
+        return cls(s.w_out, s.w_limit, s.w_cover, s.w_prior, s.w_couple, s.w_extend, s.w_sil)
 
 
 class ResidualArgs(eqx.Module):
@@ -143,13 +149,30 @@ def _pose_of(x, args: ResidualArgs, free):
     return args.base.at[jnp.asarray(free)].set(x)
 
 
-def residuals(x, args: ResidualArgs, *, free, objective, forearm=False, out_rows=0):
+def residuals(x, args: ResidualArgs, *, free, objective, forearm=False, out_rows=0, sil_rows=0):
     """The residual vector for the free DOFs ``x`` (len(free),); concatenated groups (see
     the module). The values of :func:`residuals_and_jacobian` (its Jacobian is dead code
     here and is removed under ``jit``); ``jax.jacfwd`` of this is the reference the
     explicit Jacobian is tested against."""
     return residuals_and_jacobian(x, args, free=free, objective=objective, forearm=forearm,
-                                  out_rows=out_rows)[0]
+                                  out_rows=out_rows, sil_rows=sil_rows)[0]
+
+
+def _silhouette_rows(args: ResidualArgs, uv, vc, sil_rows: int):
+    """The 2-D outside group: of every hand candidate (``vc`` (C, 3); ``uv`` (N, C, 2) its
+    projections, without gradient, for the choice) in every view, the ``sil_rows``
+    largest distances outside the masks. Returns ``(candidate index (S,), value mm (S,),
+    d value / d point (S, 3))``; the values are recomputed at the chosen points, so they
+    carry the pose's gradient."""
+    cov = args.cover
+    n_v, n_c = uv.shape[:2]
+    val, _ = image_value_and_grad(cov.outside, jnp.arange(n_v)[:, None], uv)  # (N, C)
+    _, sid = jax.lax.top_k(val.reshape(-1), min(sil_rows, val.size))
+    view, cid = sid // n_c, sid % n_c
+    uv_s, Juv = project_rows(cov, view, vc[cid])  # (S, 2), (S, 2, 3)
+    v_s, g_s = image_value_and_grad(cov.outside, view, uv_s)
+    sc = cov.mm_per_px[view]
+    return cid, sc * v_s, sc[:, None] * jnp.einsum("sc,scd->sd", g_s, Juv)
 
 
 def _outside_rows(args: ResidualArgs, v, full: bool, out_rows: int):
@@ -163,7 +186,7 @@ def _outside_rows(args: ResidualArgs, v, full: bool, out_rows: int):
     return jnp.arange(nv), v, val, g
 
 
-def residuals_and_jacobian(x, args: ResidualArgs, *, free, objective, forearm=False, out_rows=0):
+def residuals_and_jacobian(x, args: ResidualArgs, *, free, objective, forearm=False, out_rows=0, sil_rows=0):
     """:func:`residuals` and its Jacobian (R, len(free)), built explicitly from one forward
     kinematics pass and the analytic skinning Jacobian (``skin_pose_jacobian``) of only
     the vertices that have rows: the linear part optimistix materialises is then one small
@@ -173,7 +196,9 @@ def residuals_and_jacobian(x, args: ResidualArgs, *, free, objective, forearm=Fa
     ``out_rows`` (objective ``full``; 0 = every vertex): the outside group holds the
     ``out_rows`` largest outside distances only (``jax.lax.top_k``; the sum of the largest
     squares is continuous in the pose, and equals the full penalty while at most that many
-    vertices are outside)."""
+    vertices are outside). ``sil_rows`` (objective ``full``; 0 = off): the 2-D silhouette
+    group, the ``sil_rows`` largest outside-the-mask distances (mm at the workspace) of the
+    hand candidates over every view (pixel-exact, where the voxel hull is coarse)."""
     model, w = args.model, args.w
     fr = jnp.asarray(free)
     pose = _pose_of(x, args, free)
@@ -185,12 +210,17 @@ def residuals_and_jacobian(x, args: ResidualArgs, *, free, objective, forearm=Fa
     ids, pos = [oid], [vo]
     if full:
         cand = coverage_candidates(model, pose, v, forearm)
-        assign = assign_contours(args.cover, jax.lax.stop_gradient(cand))  # (N, K)
+        uv = project_views(args.cover, jax.lax.stop_gradient(cand))  # (N, C, 2)
+        assign = assign_projected(args.cover, uv)  # (N, K)
         a = assign.reshape(-1)
         n_vc = -(-nv // ASSIGN_STRIDE)  # vertex candidates; the forearm stub's points follow
         pc = cand[a]  # (N*K, 3)
         ids.append(jnp.minimum(a, n_vc - 1) * ASSIGN_STRIDE)
         pos.append(pc)
+        if sil_rows:
+            sc, sval, sdv = _silhouette_rows(args, uv[:, :n_vc], cand[:n_vc], sil_rows)
+            ids.append(sc * ASSIGN_STRIDE)
+            pos.append(cand[sc])
     # One skinning Jacobian for every row that needs one (outside vertices, assigned
     # contour candidates); the wrist columns use the row's own position, so a forearm
     # stub point (rigid with the wrist) gets its wrist columns right and its finger
@@ -204,7 +234,8 @@ def residuals_and_jacobian(x, args: ResidualArgs, *, free, objective, forearm=Fa
         lim = limit_term(model, pose, w)
         r.append(lim.r)
         J.append(lim.J[:, fr])
-        Jc = Js[:, no:]
+        nc = a.shape[0]
+        Jc = Js[:, no:no + nc]
         if forearm:  # the stub moves with the wrist only
             angle = jnp.asarray(np.isin(np.asarray(free), FINGER_DOFS))
             Jc = jnp.where(angle[:, None, None] & (a >= n_vc)[None, :, None], 0.0, Jc)
@@ -214,24 +245,26 @@ def residuals_and_jacobian(x, args: ResidualArgs, *, free, objective, forearm=Fa
         for t in (prior_term(model, pose, args.prior, w), coupling_term(pose, w), extension_term(pose, w)):
             r.append(t.r)
             J.append(t.J[:, fr])
+        if sil_rows:
+            r.append(w.sil * sval)
+            J.append(w.sil * jnp.einsum("sd,fsd->sf", sdv, Js[:, no + nc:]))
     return jnp.concatenate(r), jnp.concatenate(J, 0)
 
 
-def explicit_residuals(free, objective, forearm, out_rows=0):
+def explicit_residuals(free, objective, forearm, out_rows=0, sil_rows=0):
     """``residuals(x, args)`` as a ``custom_jvp`` whose tangent is the explicit Jacobian
     times the tangent (what LM's linearisation then stores)."""
+    kw = dict(free=free, objective=objective, forearm=forearm, out_rows=out_rows, sil_rows=sil_rows)
 
     @jax.custom_jvp
     def f(x, args):
-        return residuals_and_jacobian(x, args, free=free, objective=objective, forearm=forearm,
-                                      out_rows=out_rows)[0]
+        return residuals_and_jacobian(x, args, **kw)[0]
 
     @f.defjvp
     def f_jvp(primals, tangents):
         x, args = primals
         dx, _ = tangents
-        r, J = residuals_and_jacobian(x, args, free=free, objective=objective, forearm=forearm,
-                                      out_rows=out_rows)
+        r, J = residuals_and_jacobian(x, args, **kw)
         return r, J @ dx
 
     return f

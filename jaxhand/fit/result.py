@@ -48,7 +48,10 @@ class FitResult(_Traced):
     fraction of vertices inside; ``ok`` whether the method ended cleanly (no NaN, converged
     or at the cap); ``status`` a short text ("converged", "max_iter", "nan", ...);
     ``method``; ``time_ms`` per stage in ms (set by the caller that measures; data, not a
-    static field: the times differ from frame to frame).
+    static field: the times differ from frame to frame); ``quality``: how far the fit
+    explains the silhouettes (a :class:`jaxhand.fit.quality.Quality`, set by
+    :func:`jaxhand.fit.fit_frame`; ``None`` from the bare fitters); ``side``: the hand's side
+    (``""`` where the caller chose the model).
     """
 
     inside_rate: Any
@@ -56,6 +59,8 @@ class FitResult(_Traced):
     status: str = eqx.field(static=True, default="")
     method: str = eqx.field(static=True, default="")
     time_ms: dict = eqx.field(default_factory=dict)
+    quality: Any = None
+    side: str = eqx.field(static=True, default="")
 
     def named_pose(self) -> dict:
         """The pose as ``{DOF name: value}`` in degrees / mm."""

@@ -19,8 +19,8 @@ import dataclasses
 from ..camera import WORKSPACE_SIZE_MM
 from ..errors import FitError
 
-__all__ = ["METHODS", "OBJECTIVES", "FORCES", "SEGMENT_MODES", "needs_coverage", "PaperSettings",
-           "LMSettings", "FitSettings", "TrackSettings", "ShapeSettings"]
+__all__ = ["METHODS", "OBJECTIVES", "FORCES", "SEGMENT_MODES", "SIDES", "needs_coverage", "PaperSettings",
+           "LMSettings", "InitSettings", "QualityThresholds", "FitSettings", "TrackSettings", "ShapeSettings"]
 
 #: The fitting methods, as named in settings, configs and the command line.
 METHODS = ("paper", "lm")
@@ -28,6 +28,8 @@ METHODS = ("paper", "lm")
 OBJECTIVES = ("paper", "full")
 #: ``PaperSettings.force``: the attraction force's magnitude.
 FORCES = ("distance", "unit")
+#: ``FitSettings.side``: the hand's side, or ``auto`` (fit both, keep the better).
+SIDES = ("right", "left", "auto")
 #: ``ShapeSettings.segments``: how the bone-length factors are grouped.
 SEGMENT_MODES = ("digit", "phalanx")
 
@@ -94,7 +96,10 @@ class LMSettings:
     ``out_rows`` (objective ``full``): the outside group keeps the vertices with the
     largest outside distances only (0 = all ~2000): the Jacobian then needs the skinning
     Jacobian of those and of the assigned contour candidates only (2x faster steps, the
-    same accuracy at 256; see docs/fitting.md).
+    same accuracy at 256; see docs/fitting.md). ``w_sil`` / ``sil_rows`` (objective
+    ``full``): the 2-D silhouette group, the ``sil_rows`` largest distances (mm at the
+    workspace) by which a hand vertex projects outside a mask over every view, weighted
+    ``w_sil`` (``sil_rows`` 0 = off).
     """
 
     objective: str = "full"
@@ -116,6 +121,8 @@ class LMSettings:
     refine_steps: int = 8
     refine_polish: int = 15
     out_rows: int = 256
+    w_sil: float = 0.5
+    sil_rows: int = 256
 
     def __post_init__(self):
         if self.objective not in OBJECTIVES:
@@ -132,6 +139,52 @@ class LMSettings:
             raise FitError("LMSettings.starts must hold at least one start")
         if not (isinstance(self.out_rows, int) and self.out_rows >= 0):
             raise FitError(f"LMSettings.out_rows must be an int >= 0 (0 = every vertex), got {self.out_rows!r}")
+        if not (isinstance(self.sil_rows, int) and self.sil_rows >= 0):
+            raise FitError(f"LMSettings.sil_rows must be an int >= 0 (0 = no silhouette group), got {self.sil_rows!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class InitSettings:
+    """The global initialisation of a frame whose hand base is unknown
+    (:func:`jaxhand.fit.init.locate`). ``level``: the octree level it carves at (at most
+    the fit's); ``turns``: start orientations per direction of the voxel model's long axis
+    (turns about it: 4 covers both palm normals and both sides-on views); ``curls``: the
+    fingers' curl in each orientation's starts (fractions of the flexion limits: open and
+    half-closed, so a fist has a start near it); ``steps``: LM steps of each start's short
+    solve (wrist free); ``keep``: the best starts (by silhouette IoU, over every side tried)
+    that get the full fit, of which the best explaining fit is kept."""
+
+    level: int = 6
+    turns: int = 4
+    curls: tuple = (0.0, 0.5)
+    steps: int = 15
+    keep: int = 3
+
+    def __post_init__(self):
+        if not (1 <= self.level <= 9) or self.turns < 1 or self.steps < 1 or self.keep < 1 or not self.curls:
+            raise FitError(f"InitSettings: level must be in 1..9, turns, steps and keep >= 1 and curls not "
+                           f"empty, got {self}")
+
+
+@dataclasses.dataclass(frozen=True)
+class QualityThresholds:
+    """The thresholds of a fit's quality flag (fractions; :mod:`jaxhand.fit.quality`):
+    ``failed`` when the fit ended in NaN or some view's silhouette IoU is below
+    ``failed_iou``; ``doubtful`` when the mean IoU is below ``good_iou``, some view's is
+    below ``doubtful_iou`` or some view leaves more than ``doubtful_unexplained`` of its
+    mask unexplained; ``good`` otherwise. Measured on the foreign-hand benchmark
+    (docs/foreign_hands.md)."""
+
+    good_iou: float = 0.88
+    doubtful_iou: float = 0.75
+    failed_iou: float = 0.60
+    doubtful_unexplained: float = 0.20
+
+    def __post_init__(self):
+        if not (0 <= self.failed_iou <= self.doubtful_iou <= self.good_iou <= 1) or not (
+                0 <= self.doubtful_unexplained <= 1):
+            raise FitError(f"QualityThresholds: need 0 <= failed_iou <= doubtful_iou <= good_iou <= 1 and "
+                           f"doubtful_unexplained in [0, 1], got {self}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -140,19 +193,28 @@ class FitSettings:
     ``level``: the octree's finest level; ``center``/``size``: the workspace cube (mm);
     ``field_level``: the distance field's level (``None``: :func:`jaxhand.field.build_field`'s
     default, the octree's level up to 8, i.e. 2 mm cells for the 512 mm cube; a coarser
-    field is faster to build, see docs/fitting.md); ``paper``/``lm``: the methods' own settings."""
+    field is faster to build, see docs/fitting.md); ``side``: the hand's side, ``"right"``,
+    ``"left"``, ``"auto"`` (fit both and keep the one whose silhouettes agree better with
+    the masks) or ``None`` (the model's own side: right for the default hand); ``paper``/``lm``: the methods' own settings; ``init``: the global
+    initialisation of a frame without a start pose (:class:`InitSettings`); ``quality``:
+    the thresholds of the result's quality flag (:class:`QualityThresholds`)."""
 
     method: str = "lm"
     level: int = 7
     center: tuple = (0.0, 0.0, 0.0)
     size: float = WORKSPACE_SIZE_MM
     field_level: int | None = None
+    side: str | None = None
     paper: PaperSettings = PaperSettings()
     lm: LMSettings = LMSettings()
+    init: InitSettings = InitSettings()
+    quality: QualityThresholds = QualityThresholds()
 
     def __post_init__(self):
         if self.method not in METHODS:
             raise FitError(f"unknown method {self.method!r}; expected one of {METHODS}")
+        if self.side is not None and self.side not in SIDES:
+            raise FitError(f"side must be one of {SIDES} (or None: the model's own), got {self.side!r}")
         if not (1 <= int(self.level) <= 9):
             raise FitError(f"level must be in 1..9, got {self.level}")
         if self.field_level is not None and not (1 <= int(self.field_level) <= int(self.level)):
@@ -202,11 +264,19 @@ class ShapeSettings:
     ``w_couple`` (per degree): the pose terms of the ``lm`` fitter, with
     :class:`LMSettings`' defaults; ``w_shape``: the length factors' prior (per percent away
     from the scale); ``free_wrist``: fit the wrist's 6 DOF (default; off when the hand base
-    is known).
+    is known); ``fit_knuckles``: estimate each finger's knuckle (MP) offset in the palm
+    plane, ``fit_thumb``: the thumb base's offset and axes; their weak priors toward the
+    template: ``w_knuckle``, ``w_thumb_base`` (per mm), ``w_thumb_axes`` (per degree).
     """
 
     segments: str = "digit"
     fit_width: bool = True
+    fit_knuckles: bool = True
+    fit_thumb: bool = True
+    refit: bool = True
+    w_knuckle: float = 0.1
+    w_thumb_base: float = 0.1
+    w_thumb_axes: float = 0.1
     rounds: int = 1
     steps: int = 40
     n_contour: int = 256

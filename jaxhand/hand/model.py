@@ -19,7 +19,7 @@ from .mesh import build_mesh
 from .skeleton import (DIGITS, DOF_NAMES, N_DOF, HandShape, build_bones, joint_limits,
                        tip_bones)
 
-__all__ = ["HandModel", "default_hand", "build_hand", "skin", "skin_pose_jacobian", "forward_kinematics",
+__all__ = ["HandModel", "default_hand", "build_hand", "mirror_hand", "skin", "skin_pose_jacobian", "forward_kinematics",
            "blend_vertices", "joint_positions", "fingertips", "dof_frames", "rotvec_to_matrix",
            "matrix_to_rotvec", "Kinematics", "StaticArray"]
 
@@ -50,9 +50,11 @@ class HandModel(eqx.Module):
     (B, 3, 3) joint centres and axes at pose 0, ``tip_offset`` (5, 3) fingertip in its last
     bone's frame, ``lower``/``upper`` (31,) joint limits, ``mirror`` (3,) the hand-frame
     reflection (``(1, -1, 1)`` for a left hand).
-    Static: ``faces`` (F, 3) as a tuple-free numpy array wrapper, ``parents``,
-    ``dof_bone``/``dof_axis`` (which bone and local axis each angle DOF turns),
-    ``bone_names``, ``side``.
+    Static: the faces (F, 3) as a hashable numpy wrapper, ``parents``, ``bone_dofs`` (which
+    bone and local axis each angle DOF turns), ``bone_names``, ``tip_bone``, ``shape`` (the
+    right-hand :class:`HandShape` the mesh was built from), ``part_static``. ``side`` and
+    ``faces`` (in this side's winding) are properties: a left hand differs from a right one
+    only in ``mirror``, so both share every compiled function.
     """
 
     verts: jnp.ndarray
@@ -64,13 +66,12 @@ class HandModel(eqx.Module):
     upper: jnp.ndarray
     mirror: jnp.ndarray
     downstream: jnp.ndarray  # (31, B) 1 where bone b is turned by DOF d
-    faces_static: StaticArray = eqx.field(static=True)
+    faces_static: StaticArray = eqx.field(static=True)  # the right-hand (unmirrored) winding
     parents: tuple = eqx.field(static=True)
     bone_dofs: tuple = eqx.field(static=True)  # per bone: ((dof, local axis, sign), ...)
     bone_names: tuple = eqx.field(static=True)
     tip_bone: tuple = eqx.field(static=True)
-    side: str = eqx.field(static=True)
-    shape: HandShape = eqx.field(static=True)
+    shape: HandShape = eqx.field(static=True)  # of the right hand: the side is the mirror's
     part_static: StaticArray = eqx.field(static=True)
 
     @property
@@ -78,9 +79,17 @@ class HandModel(eqx.Module):
         return self.verts.shape[0]
 
     @property
+    def side(self) -> str:
+        """``"left"`` when the model is mirrored, else ``"right"`` (the side is data, not a
+        static field, so a left and a right hand share every compiled fit)."""
+        return "left" if float(np.asarray(self.mirror)[1]) < 0 else "right"
+
+    @property
     def faces(self) -> np.ndarray:
-        """(F, 3) int32 triangle indices, outward-facing (counter-clockwise)."""
-        return self.faces_static.a
+        """(F, 3) int32 triangle indices, outward-facing (counter-clockwise) for this side:
+        a reflection turns the winding."""
+        f = self.faces_static.a
+        return f[:, ::-1] if self.side == "left" else f
 
     @property
     def part(self) -> np.ndarray:
@@ -138,15 +147,23 @@ def build_hand(shape: HandShape = HandShape()) -> HandModel:
     lo, hi = joint_limits()
     f32 = lambda a: jnp.asarray(a, dtype=jnp.float32)
     mirror = np.array([1.0, -1.0, 1.0]) if shape.side == "left" else np.ones(3)
-    if shape.side == "left":
-        faces = faces[:, ::-1].copy()  # a reflection flips the winding
     return HandModel(
         verts=f32(verts), weights=f32(weights), bone_origin=f32(np.stack([b.origin for b in bones])),
         bone_frame=f32(np.stack([b.frame for b in bones])), tip_offset=f32(np.stack(tip_off)),
         lower=f32(np.where(np.isfinite(lo), lo, -1e9)), upper=f32(np.where(np.isfinite(hi), hi, 1e9)),
         mirror=f32(mirror), downstream=f32(down), faces_static=StaticArray(faces.astype(np.int32)), parents=parents,
         bone_dofs=tuple(b.dofs for b in bones), bone_names=tuple(b.name for b in bones),
-        tip_bone=tuple(tips), side=shape.side, shape=shape, part_static=StaticArray(part.astype(np.int32)))
+        tip_bone=tuple(tips), shape=dataclasses.replace(shape, side="right"),
+        part_static=StaticArray(part.astype(np.int32)))
+
+
+def mirror_hand(model: HandModel) -> HandModel:
+    """The same hand of the other side: a left hand is a right one reflected in its hand
+    frame (``world = R(r) M x + t`` with ``M = diag(1, -1, 1)``), so this flips the mirror
+    (the faces' winding follows) and keeps every other array and every static field (a
+    profile's shape included): the mirror image shares the original's compiled fits."""
+    flip = jnp.asarray([1.0, -1.0, 1.0], model.mirror.dtype)
+    return dataclasses.replace(model, mirror=model.mirror * flip)
 
 
 def default_hand(side: str = "right", scale: float = 1.0) -> HandModel:

@@ -1,0 +1,140 @@
+"""How far a fit can be trusted: the fitted model's silhouettes against the masks.
+
+Per view, the posed model is rendered (:func:`jaxhand.render.rasterize`) and
+compared with the mask: ``iou`` (intersection over union), ``unexplained`` (the fraction of
+the mask the model leaves uncovered) and ``excess`` (the fraction of the model's silhouette
+outside the mask). A forearm in the masks is not the hand's business: the pixels the
+model's forearm stub covers (:mod:`jaxhand.hand.forearm`, rigid with the wrist) are left
+out of all three. The frame's ``flag`` is
+
+* ``failed``: the fit ended in NaN, or some view's IoU is below ``failed_iou`` (a flipped,
+  mirrored or lost hand: the silhouettes are not explained);
+* ``doubtful``: the mean IoU is below ``good_iou``, or some view leaves more than
+  ``doubtful_unexplained`` of its mask unexplained or has an IoU below ``doubtful_iou``
+  (a finger or a view the model does not explain);
+* ``good`` otherwise.
+
+The thresholds (:class:`jaxhand.fit.settings.QualityThresholds`) are measured on the foreign-hand benchmark
+(``benchmarks/foreign.py``, docs/foreign_hands.md): good fits of hands that are not
+jaxhand's mesh, and deliberately flipped or mirrored ones. Rendering runs at every
+``step``-th pixel centre (default 2: 320 x 240 of a 640 x 480 view; model and mask are
+sampled at the same centres).
+
+What it holds: :class:`QualityThresholds`, :class:`ViewAgreement`, :class:`Quality`,
+:func:`view_agreement` and :func:`assess`. What it does not: the fitting itself, or the
+checks of the input masks (:mod:`jaxhand.silhouette`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Sequence
+
+import cv2
+import numpy as np
+
+from ..camera import Camera, project_numpy
+from ..errors import FitError
+from ..geometry import rotvecs_to_matrices_np
+from ..hand import HandModel
+from ..hand.forearm import forearm_mesh
+from ..render import posed_vertices, rasterize
+from .pose import WRIST_R, WRIST_T
+from .settings import QualityThresholds
+
+__all__ = ["ViewAgreement", "Quality", "QUALITY_FLAGS", "view_agreement", "assess"]
+
+QUALITY_FLAGS = ("good", "doubtful", "failed")
+
+
+@dataclasses.dataclass(frozen=True)
+class ViewAgreement:
+    """One view's agreement of the fitted model with its mask (fractions)."""
+
+    camera: str
+    iou: float
+    unexplained: float
+    excess: float
+
+
+@dataclasses.dataclass(frozen=True)
+class Quality:
+    """A frame's quality: ``flag`` (good / doubtful / failed), the per-view agreement, the
+    mean IoU, and the ``reasons`` for a flag other than good."""
+
+    flag: str
+    views: tuple
+    iou_mean: float
+    reasons: tuple = ()
+
+    @property
+    def iou_min(self) -> float:
+        return min((v.iou for v in self.views), default=0.0)
+
+    def to_dict(self) -> dict:
+        """The result file's ``quality`` object."""
+        return {"flag": self.flag, "iou_mean": round(self.iou_mean, 4), "iou_min": round(self.iou_min, 4),
+                "unexplained_max": round(max((v.unexplained for v in self.views), default=1.0), 4),
+                "reasons": list(self.reasons),
+                "views": {v.camera: {"iou": round(v.iou, 4), "unexplained": round(v.unexplained, 4),
+                                     "excess": round(v.excess, 4)} for v in self.views}}
+
+
+def _silhouettes(verts, faces, cameras, step: int) -> np.ndarray:
+    """(N, H', W') bool: the mesh rendered at every ``step``-th pixel centre of each view
+    (pixel ``(i, j)`` is the camera's ``(step*i, step*j)``)."""
+    out = []
+    for cam in cameras:
+        uv, z = project_numpy(cam, verts)
+        if np.any(z <= 1.0):
+            raise FitError(f"camera {cam.name!r}: part of the fitted hand is behind the camera")
+        out.append(rasterize(uv / step, faces, -(-cam.width // step), -(-cam.height // step)) > 0)
+    return np.stack(out)
+
+
+def view_agreement(model: HandModel, pose, masks, cameras: Sequence[Camera], *, step: int = 2,
+                   forearm: bool = True) -> tuple:
+    """Per view the :class:`ViewAgreement` of the model at ``pose`` (31,) with ``masks``
+    (N, H, W); ``forearm``: leave out the pixels of the model's forearm stub."""
+    masks = np.asarray(masks)
+    if masks.ndim != 3 or len(masks) != len(cameras):
+        raise FitError(f"view_agreement: masks must be (N, H, W) for the {len(cameras)} cameras, got {masks.shape}")
+    pose = np.asarray(pose, np.float64)
+    hand = _silhouettes(posed_vertices(model, pose), model.faces, cameras, step)
+    if forearm:
+        fv, ff = forearm_mesh(model.shape.scale)
+        ff = ff[:, ::-1] if model.side == "left" else ff  # the mirror turns the winding
+        A = rotvecs_to_matrices_np(pose[WRIST_R]) @ np.diag(np.asarray(model.mirror, np.float64))
+        stub = _silhouettes(fv @ A.T + pose[WRIST_T], ff, cameras, step) & ~hand
+        kernel = np.ones((3, 3), np.uint8)
+        stub = np.stack([cv2.dilate(s.astype(np.uint8), kernel) > 0 for s in stub]) & ~hand
+    else:
+        stub = np.zeros_like(hand)
+    out = []
+    for c, h, a, m in zip(cameras, hand, stub, masks):
+        m = (m[::step, ::step] > 0) & ~a
+        inter = float(np.count_nonzero(h & m))
+        union = float(np.count_nonzero(h | m))
+        nm, nh = float(np.count_nonzero(m)), float(np.count_nonzero(h))
+        out.append(ViewAgreement(c.name, inter / union if union else 0.0, 1.0 - inter / nm if nm else 1.0,
+                                 1.0 - inter / nh if nh else 1.0))
+    return tuple(out)
+
+
+def assess(model: HandModel, pose, masks, cameras: Sequence[Camera], *, ok: bool = True,
+           thresholds: QualityThresholds = QualityThresholds(), step: int = 2, forearm: bool = True) -> Quality:
+    """The :class:`Quality` of a fit at ``pose`` (31,) of ``masks`` (N, H, W); ``ok``: the
+    fitter's own verdict (False: NaN, so ``failed``)."""
+    th = thresholds
+    if not ok or not np.all(np.isfinite(np.asarray(pose))):
+        return Quality("failed", (), 0.0, ("the fit ended in NaN",))
+    views = view_agreement(model, pose, masks, cameras, step=step, forearm=forearm)
+    mean = float(np.mean([v.iou for v in views]))
+    failed = [f"view {v.camera!r}: IoU {v.iou:.2f} < {th.failed_iou:g}" for v in views if v.iou < th.failed_iou]
+    if failed:
+        return Quality("failed", views, mean, tuple(failed))
+    reasons = [f"mean IoU {mean:.2f} < {th.good_iou:g}"] if mean < th.good_iou else []
+    reasons += [f"view {v.camera!r}: IoU {v.iou:.2f} < {th.doubtful_iou:g}" for v in views if v.iou < th.doubtful_iou]
+    reasons += [f"view {v.camera!r}: {v.unexplained:.0%} of the mask unexplained" for v in views
+                if v.unexplained > th.doubtful_unexplained]
+    return Quality("doubtful" if reasons else "good", views, mean, tuple(reasons))
