@@ -194,8 +194,10 @@ def test_cli_default_scene_writes_results(tmp_path):
     assert rc == 0
     doc = json.loads((out / "default.json").read_text())
     for key in ("pose", "pose_units", "fingertips_mm", "joints_mm", "inside_rate", "iterations",
-                "time_ms", "trace", "errors"):
+                "time_ms", "trace", "errors", "side", "quality"):
         assert key in doc
+    assert doc["side"] == "right" and doc["quality"]["flag"] in ("good", "doubtful", "failed")
+    assert set(doc["quality"]["views"]) == {"front", "side", "top", "oblique"}
     assert set(doc["fingertips_mm"]) == {"thumb", "index", "middle", "ring", "little"}
     assert len(doc["pose"]) == 31
     assert not list(out.glob("*.tmp")) and not list(out.glob(".*"))
@@ -213,6 +215,7 @@ def test_cli_capture_and_errors(tmp_path, capsys):
                "--level", str(LEVEL), "--out", str(out), "--quiet", "--save-mesh"])
     assert rc == 0
     assert (out / "000000.json").exists() and (out / "000000.ply").exists()
+    assert json.loads((out / "000000.json").read_text())["quality"]["flag"] == "good"
     assert main(["--capture", str(tmp_path / "nope"), "--out", str(out)]) == 2
     assert "error" in capsys.readouterr().err
 

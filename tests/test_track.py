@@ -103,3 +103,4 @@ def test_cli_track_writes_per_frame_json(seq, hand, cams4, tmp_path, capsys):
         assert doc["lost_reason"] == ("first" if k == 0 else "")
         assert doc["errors"]["mean_deg"] < 5.0
         assert set(doc["time_ms"]) >= {"carve", "field", "fit", "total"}
+        assert doc["quality"]["flag"] == "good" and doc["side"] == "right"

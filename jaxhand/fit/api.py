@@ -92,9 +92,10 @@ def fit_frame(masks, cameras: Sequence[Camera], init_pose=None, settings: FitSet
     in ms; ``result.quality`` the :class:`jaxhand.fit.quality.Quality` (per-view IoU, the
     flag); ``result.side`` the side fitted.
 
-    ``init_pose`` (31,): the start (its wrist is kept when the settings freeze it); ``None``:
-    the hand base is unknown, :func:`jaxhand.fit.init.locate` finds it (and the wrist is
-    fitted). ``settings.side``: the model's side, or ``"auto"``: both sides are fitted and
+    ``init_pose`` (31,): the start (its wrist is kept when the settings freeze it; where the
+    wrist is free and the fit from it does not explain the silhouettes well, the global
+    initialisation is tried too); ``None``: the hand base is unknown,
+    :func:`jaxhand.fit.init.locate` finds it (and the wrist is fitted). ``settings.side``: the model's side, or ``"auto"``: both sides are fitted and
     the one whose silhouettes agree better with the masks is kept. ``model``: the hand (e.g.
     a profile's; mirrored for the other side), default the default hand.
 
@@ -104,20 +105,45 @@ def fit_frame(masks, cameras: Sequence[Camera], init_pose=None, settings: FitSet
     """
     masks = np.asarray(masks)
     hands = hands_for(settings, model)
-    t0 = time.perf_counter()
+    times = {"silhouettes": float(time_silhouettes_ms), "init": 0.0, "fit": 0.0, "quality": 0.0}
+    wrist_free = settings.lm.freeze_wrist is False if settings.method == "lm" else not settings.paper.freeze_wrist
     if init_pose is None:
-        starts = [(c.model, c.pose) for c in locate(masks, cameras, settings, hands)]
-        settings = dataclasses.replace(settings, lm=dataclasses.replace(settings.lm, freeze_wrist=False),
-                                       paper=dataclasses.replace(settings.paper, freeze_wrist=False))
+        starts = _located(masks, cameras, settings, hands, times)
+        settings = _free_wrist(settings)
     else:
         p0 = check_pose(init_pose, "init_pose")
         starts = [(h, p0) for h in hands]
-    t_init = elapsed_ms(t0) if init_pose is None else 0.0
     vm, field, t = carve_and_field(masks, cameras, settings, center=hand_centre(starts[0][0], jnp.asarray(starts[0][1])))
+    times.update(t)
     cov = make_coverage(masks, cameras, settings.center) if (
         settings.method == "lm" and needs_coverage("lm", settings.lm)) else None
+    best = _fit_starts(starts, field, cov, masks, cameras, settings, times)
+    if init_pose is not None and wrist_free and best.quality.flag != "good":
+        # A start that does not explain the silhouettes (turned end for end, mirrored, far
+        # off): where the wrist may move, the global initialisation gets its chance too.
+        alt = _fit_starts(_located(masks, cameras, settings, hands, times), field, cov, masks, cameras, settings, times)
+        best = alt if _better(alt, best) else best
+    times["total"] = sum(times.values())
+    return dataclasses.replace(best, time_ms=times), vm
+
+
+def _free_wrist(settings: FitSettings) -> FitSettings:
+    return dataclasses.replace(settings, lm=dataclasses.replace(settings.lm, freeze_wrist=False),
+                               paper=dataclasses.replace(settings.paper, freeze_wrist=False))
+
+
+def _located(masks, cameras, settings, hands, times) -> list:
+    """The global initialisation's starts ``[(hand, pose), ...]``, timed into ``times``."""
+    t0 = time.perf_counter()
+    out = [(c.model, c.pose) for c in locate(masks, cameras, settings, hands)]
+    times["init"] += elapsed_ms(t0)
+    return out
+
+
+def _fit_starts(starts, field, cov, masks, cameras, settings: FitSettings, times) -> FitResult:
+    """The method from every ``(hand, start)``; the fit that explains the silhouettes best,
+    with its quality report. Fit and quality times are added into ``times``."""
     best = None
-    t_fit = t_quality = 0.0
     for hand, p0 in starts:
         t0 = time.perf_counter()
         if settings.method == "paper":
@@ -125,13 +151,11 @@ def fit_frame(masks, cameras: Sequence[Camera], init_pose=None, settings: FitSet
         else:
             res = fit_lm(hand, field, p0, settings.lm, coverage=cov)
         jax.block_until_ready(res.pose)
-        t_fit += elapsed_ms(t0)
+        times["fit"] += elapsed_ms(t0)
         t0 = time.perf_counter()
         q = assess(hand, np.asarray(res.pose), masks, cameras, ok=bool(res.ok), thresholds=settings.quality)
-        t_quality += elapsed_ms(t0)
+        times["quality"] += elapsed_ms(t0)
         res = dataclasses.replace(res, quality=q, side=hand.side)
         if _better(res, best):
             best = res
-    times = {"silhouettes": float(time_silhouettes_ms), "init": t_init, **t, "fit": t_fit, "quality": t_quality}
-    times["total"] = sum(times.values())
-    return dataclasses.replace(best, time_ms=times), vm
+    return best

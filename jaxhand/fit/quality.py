@@ -7,8 +7,9 @@ outside the mask). A forearm in the masks is not the hand's business: the pixels
 model's forearm stub covers (:mod:`jaxhand.hand.forearm`, rigid with the wrist) are left
 out of all three. The frame's ``flag`` is
 
-* ``failed``: the fit ended in NaN, or some view's IoU is below ``failed_iou`` (a flipped,
-  mirrored or lost hand: the silhouettes are not explained);
+* ``failed``: the fit ended in NaN, some view's IoU is below ``failed_iou`` or some view
+  leaves more than ``failed_unexplained`` of its mask unexplained (a flipped, mirrored or
+  lost hand: the silhouettes are not explained);
 * ``doubtful``: the mean IoU is below ``good_iou``, or some view leaves more than
   ``doubtful_unexplained`` of its mask unexplained or has an IoU below ``doubtful_iou``
   (a finger or a view the model does not explain);
@@ -131,6 +132,8 @@ def assess(model: HandModel, pose, masks, cameras: Sequence[Camera], *, ok: bool
     views = view_agreement(model, pose, masks, cameras, step=step, forearm=forearm)
     mean = float(np.mean([v.iou for v in views]))
     failed = [f"view {v.camera!r}: IoU {v.iou:.2f} < {th.failed_iou:g}" for v in views if v.iou < th.failed_iou]
+    failed += [f"view {v.camera!r}: {v.unexplained:.0%} of the mask unexplained" for v in views
+               if v.unexplained > th.failed_unexplained]
     if failed:
         return Quality("failed", views, mean, tuple(failed))
     reasons = [f"mean IoU {mean:.2f} < {th.good_iou:g}"] if mean < th.good_iou else []

@@ -169,8 +169,8 @@ class InitSettings:
 @dataclasses.dataclass(frozen=True)
 class QualityThresholds:
     """The thresholds of a fit's quality flag (fractions; :mod:`jaxhand.fit.quality`):
-    ``failed`` when the fit ended in NaN or some view's silhouette IoU is below
-    ``failed_iou``; ``doubtful`` when the mean IoU is below ``good_iou``, some view's is
+    ``failed`` when the fit ended in NaN, some view's silhouette IoU is below ``failed_iou``
+    or some view leaves more than ``failed_unexplained`` of its mask unexplained; ``doubtful`` when the mean IoU is below ``good_iou``, some view's is
     below ``doubtful_iou`` or some view leaves more than ``doubtful_unexplained`` of its
     mask unexplained; ``good`` otherwise. Measured on the foreign-hand benchmark
     (docs/foreign_hands.md)."""
@@ -179,12 +179,13 @@ class QualityThresholds:
     doubtful_iou: float = 0.75
     failed_iou: float = 0.60
     doubtful_unexplained: float = 0.20
+    failed_unexplained: float = 0.30
 
     def __post_init__(self):
         if not (0 <= self.failed_iou <= self.doubtful_iou <= self.good_iou <= 1) or not (
-                0 <= self.doubtful_unexplained <= 1):
+                0 <= self.doubtful_unexplained <= self.failed_unexplained <= 1):
             raise FitError(f"QualityThresholds: need 0 <= failed_iou <= doubtful_iou <= good_iou <= 1 and "
-                           f"doubtful_unexplained in [0, 1], got {self}")
+                           f"0 <= doubtful_unexplained <= failed_unexplained <= 1, got {self}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -265,8 +266,11 @@ class ShapeSettings:
     :class:`LMSettings`' defaults; ``w_shape``: the length factors' prior (per percent away
     from the scale); ``free_wrist``: fit the wrist's 6 DOF (default; off when the hand base
     is known); ``fit_knuckles``: estimate each finger's knuckle (MP) offset in the palm
-    plane, ``fit_thumb``: the thumb base's offset and axes; their weak priors toward the
-    template: ``w_knuckle``, ``w_thumb_base`` (per mm), ``w_thumb_axes`` (per degree).
+    plane, ``fit_thumb``: the thumb base's offset and axes; their priors toward the
+    template: ``w_knuckle_x`` (distal; an open hand does not show it), ``w_knuckle_y``,
+    ``w_thumb_base`` (per mm), ``w_thumb_axes`` (per degree); ``refit``: start each frame's
+    pose from the multi-start pose fit (:func:`~jaxhand.fit.api.fit_frame`, the template)
+    of its start pose.
     """
 
     segments: str = "digit"
@@ -274,7 +278,8 @@ class ShapeSettings:
     fit_knuckles: bool = True
     fit_thumb: bool = True
     refit: bool = True
-    w_knuckle: float = 0.1
+    w_knuckle_x: float = 1.0
+    w_knuckle_y: float = 0.2
     w_thumb_base: float = 0.1
     w_thumb_axes: float = 0.1
     rounds: int = 1

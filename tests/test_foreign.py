@@ -1,0 +1,128 @@
+"""Hands that are not jaxhand's mesh, and results that say how far they can be trusted:
+the quality flag, the side, a start that does not flip, stability to a one-pixel change of
+the masks, and a small run of the foreign-hand benchmark (benchmarks/foreign.py)."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import cv2
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "benchmarks"))
+
+import foreign as FB  # noqa: E402
+import foreign_cases as FC  # noqa: E402
+import procedural_hands as PH  # noqa: E402
+
+from jaxhand.camera import rig  # noqa: E402
+from jaxhand.capture import read_capture, write_capture  # noqa: E402
+from jaxhand.fit import FitSettings, LMSettings, fit_frame  # noqa: E402
+from jaxhand.fit.quality import QUALITY_FLAGS, assess  # noqa: E402
+from jaxhand.geometry import matrix_to_rotvec, rotvecs_to_matrices_np  # noqa: E402
+from jaxhand.hand import default_hand, fingertips  # noqa: E402
+from jaxhand.sim import base_pose, make_truth, named_pose, render_silhouettes  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def cams():
+    return rig("4view")
+
+
+def _turned(pose, axis, deg):
+    """``pose`` with the wrist turned by ``deg`` about the world ``axis`` through the hand."""
+    p = np.array(pose, np.float64)
+    R = rotvecs_to_matrices_np(np.asarray(axis, np.float64) * np.radians(deg))
+    p[3:6] = matrix_to_rotvec(R @ rotvecs_to_matrices_np(p[3:6]))
+    return p.astype(np.float32)
+
+
+def _tip_error(res, true_tips):
+    tips = np.asarray(fingertips(default_hand(res.side), res.pose))
+    return np.linalg.norm(tips - true_tips, axis=1)
+
+
+def test_quality_flags_the_truth_good_and_a_flip_or_mirror_failed(cams):
+    """The flag from the silhouettes alone: the true pose is good (IoU 1 at the sampled
+    pixels), the hand turned end for end about its long axis or mirrored is failed."""
+    hand = default_hand()
+    p = named_pose("paper-mp10")
+    masks = render_silhouettes(hand, p, cams)
+    q = assess(hand, p, masks, cams)
+    assert q.flag == "good" and q.iou_mean > 0.99 and len(q.views) == 4
+    flipped = assess(hand, _turned(p, [0, 0, 1], 180), masks, cams)
+    assert flipped.flag == "failed" and flipped.reasons
+    mirrored = assess(default_hand("left"), p, masks, cams)
+    assert mirrored.flag == "failed"
+    assert assess(hand, np.full(31, np.nan), masks, cams, ok=False).flag == "failed"
+    d = q.to_dict()
+    assert d["flag"] in QUALITY_FLAGS and set(d["views"]) == {c.name for c in cams}
+
+
+def test_side_left_fits_a_left_hand(cams, tmp_path):
+    """``--side left`` on a capture of a left hand (base unknown): the result is a left
+    hand at the true fingertips, flagged good, in every result file."""
+    from jaxhand.fit.__main__ import main
+    left = default_hand("left")
+    p = named_pose("pinch")
+    write_capture(tmp_path / "cap", cams, {"000000": render_silhouettes(left, p, cams)}, truth=make_truth(left, p))
+    assert main(["--capture", str(tmp_path / "cap"), "--side", "left", "--out", str(tmp_path / "out"), "--quiet"]) == 0
+    doc = json.loads((tmp_path / "out" / "000000.json").read_text())
+    assert doc["side"] == "left" and doc["quality"]["flag"] == "good"
+    tips = np.array([doc["fingertips_mm"][n] for n in ("thumb", "index", "middle", "ring", "little")])
+    truth = np.asarray(fingertips(left, jnp.asarray(p)))
+    assert np.linalg.norm(tips - truth, axis=1).mean() < 4.0
+
+
+def test_a_flipped_start_is_recovered_or_flagged(cams):
+    """A start turned end for end (and one mirrored about the long axis): with the wrist
+    free the fit either recovers the hand or says it failed -- never a wrong pose
+    reported good."""
+    hand = default_hand()
+    p = named_pose("paper-mp30")
+    masks = render_silhouettes(hand, p, cams)
+    true_tips = np.asarray(fingertips(hand, jnp.asarray(p)))
+    fs = FitSettings(lm=LMSettings(freeze_wrist=False))
+    for start in (_turned(base_pose(), [1, 0, 0], 180), _turned(base_pose(), [0, 0, 1], 180)):
+        res, _ = fit_frame(masks, cams, start, fs, model=hand)
+        err = _tip_error(res, true_tips).mean()
+        assert (res.quality.flag == "good" and err < 10.0) or res.quality.flag == "failed", (res.quality, err)
+        assert res.quality.flag != "good" or err < 10.0
+    # Without a start, the global initialisation finds the hand.
+    res, _ = fit_frame(masks, cams, None, FitSettings(side="right"), model=hand)
+    assert res.quality.flag == "good" and _tip_error(res, true_tips).mean() < 4.0
+
+
+def test_one_pixel_erosion_moves_the_fingertips_little(cams):
+    """A procedural foreign hand fitted from its masks and from the masks eroded by one
+    pixel (base unknown): the fingertips move by at most 3 mm on average."""
+    hand = PH.ProceduralHand(PH.sample_shape(0))
+    masks = hand.masks(FC.global_pose(FC.pose_of("open", 0), 0), cams)
+    eroded = np.stack([cv2.erode(m, np.ones((3, 3), np.uint8)) for m in masks])
+    fs = FitSettings(side="right")
+    a, _ = fit_frame(masks, cams, None, fs)
+    b, _ = fit_frame(eroded, cams, None, fs)
+    tips = lambda r: np.asarray(fingertips(default_hand(), r.pose))  # noqa: E731
+    assert np.linalg.norm(tips(a) - tips(b), axis=1).mean() <= 3.0
+
+
+def test_foreign_benchmark_small(tmp_path):
+    """The benchmark's machinery on one procedural left hand (two poses): the capture is
+    written with the hand's own fingertips, the side is found, the fingertips are near
+    the foreign hand's and every frame carries a quality flag."""
+    case = FC.Case("procedural1-left", "masks", "4view")
+    path = FC.write_case(case, tmp_path, poses=("open", "mp30"))
+    cap = read_capture(path)
+    assert cap.frames == ["mp30", "open"] and cap.truth_for("open")["fingertips_mm"]
+    rows = FB.fit_capture(cap, FitSettings(side="auto"))
+    for fr, r in rows.items():
+        # Not a flipped or mirrored fit (those are 50-150 mm off): the default model on a
+        # foreign hand; the benchmark's own figures are in docs/foreign_hands.md.
+        assert r["side"] == "left" and r["flag"] in QUALITY_FLAGS
+        assert r["tip_mean"] < 20.0, (fr, r)
+    assert abs(rows["mp30"]["index_mp_deg"] - rows["open"]["index_mp_deg"] - 30.0) < 12.0
