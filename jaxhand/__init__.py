@@ -10,7 +10,8 @@ from .hand import (DOF_NAMES, N_DOF, TIP_NAMES, HandModel, HandShape, default_ha
                    skin, fingertips, joint_positions, joint_limits, export_mesh)
 from .io import Capture, read_capture, write_capture, pose_to_dict, pose_from_dict
 from .silhouette import SilhouetteConfig, extract_masks, validate_mask, open_footage
-from .sim import render_silhouettes, render_color, named_pose, random_poses, base_pose
+from .render import render_silhouettes, render_color
+from .poses import named_pose, random_poses, base_pose
 from .carve import VoxelModel, carve, carve_batch, carve_dense
 from .field import Field, build_field, field_distance, field_inside, field_direction
 from .fit import (FitResult, FitSettings, LMSettings, PaperSettings, fit_frame, fit_lm,

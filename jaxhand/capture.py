@@ -6,8 +6,10 @@ A *capture* is a folder::
                              "cameras": [{"name", "K", "dist", "R", "t", "width", "height"}, ...],
                              "workspace": {"center": [x, y, z], "size": 512}}   # workspace optional
     <camera name>/<frame>.png   one image per camera per frame, the same frame names in every
-                                camera: a single-channel mask (non-zero = hand) or a colour image
-                                of the hand in front of a blue board
+                                camera: a single-channel mask (hand above 127, or non-zero in a
+                                0/1 mask; store masks as PNG: JPEG's ringing is thresholded but
+                                moves the outline, and a JPEG mask is warned about) or a colour
+                                image of the hand in front of a blue board
     background/<camera>.png     optional: an empty-scene colour image per camera (background
                                 difference, chroma-key estimation)
     truth.json              optional: the true pose per frame (:mod:`jaxhand.truth`)
@@ -23,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import warnings
 import shutil
 import tempfile
 from pathlib import Path
@@ -31,11 +34,11 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 
 from .camera import Camera, cameras_from_dicts, cameras_to_dicts
-from .errors import CameraError, CaptureError
+from .errors import CameraError, CaptureError, JaxhandWarning, SilhouetteError
 from .files import (check_keys, finite_number, finite_vector, image_header, list_images, natural_key,
                     read_image, read_json, replace_folder_atomic, to_jsonable, write_image_atomic,
                     write_json_atomic)
-from .silhouette import extract_masks
+from .silhouette import SilhouetteConfig, binary_mask, extract_masks, validate_mask
 from .truth import POSE_UNITS, TRUTH_FRAME_KEYS, parse_truth, pose_from_dict
 
 __all__ = ["Capture", "read_capture", "write_capture", "read_cameras", "parse_cameras_doc", "BACKGROUND_DIR"]
@@ -86,7 +89,20 @@ def parse_cameras_doc(doc, where: str) -> tuple[list[Camera], dict | None]:
     except CameraError as e:
         raise CaptureError(str(e)) from None
     ws = doc.get("workspace")
-    return cams, (None if ws is None else _parse_workspace(ws, where))
+    ws = None if ws is None else _parse_workspace(ws, where)
+    _check_units_of_translations(cams, ws, where)
+    return cams, ws
+
+
+def _check_units_of_translations(cams, workspace, where: str):
+    """A file that says mm but whose cameras all sit within a few mm of the workspace
+    centre holds metres (a real rig's cameras are decimetres to metres away)."""
+    centre = np.asarray(workspace["center"] if workspace else (0.0, 0.0, 0.0), np.float64)
+    dist = [float(np.linalg.norm(np.asarray(c.center, np.float64) - centre)) for c in cams]
+    if max(dist) < 10.0:
+        raise CaptureError(f"{where}: the cameras are {min(dist):.3g}-{max(dist):.3g} mm from the workspace centre: "
+                           "the translations 't' look like metres, but 'units' says \"mm\"; multiply every 't' "
+                           "(and the workspace) by 1000")
 
 
 
@@ -158,8 +174,9 @@ class Capture:
             return self._read(cam, self.files[(cam.name, frame)])
         sizes = {(c.width, c.height) for c in self.cameras}
         if len(sizes) > 1:
-            raise CaptureError(f"{self.path}: cameras have different sizes {sorted(sizes)}; "
-                               "use image(frame, camera=name)")
+            raise CaptureError(f"{self.path}: cameras have different image sizes {sorted(sizes)}",
+                               hint="read them one at a time: image(frame, camera=name)",
+                               cli_hint="jaxhand's fitters need one image size for every camera of a capture")
         return np.stack([self._read(c, self.files[(c.name, frame)]) for c in self.cameras])
 
     def background(self, camera: str | None = None) -> np.ndarray | None:
@@ -175,14 +192,29 @@ class Capture:
 
     def masks(self, frame: str, config=None) -> np.ndarray:
         """Binary silhouettes of ``frame``, ``(N, H, W)`` uint8 in {0, 255}. Mask captures are
-        thresholded (non-zero = hand); colour captures go through
+        thresholded (:func:`jaxhand.silhouette.binary_mask`: above 127 is hand, or non-zero in
+        a 0/1 mask) and checked (empty, or covering most of the image: a
+        :class:`SilhouetteError` naming the file); colour captures go through
         :func:`jaxhand.silhouette.extract_masks` with ``config`` (a ``SilhouetteConfig``) and
         this capture's background images when present."""
         imgs = self.image(frame)
-        if not self.is_color:
-            return np.where(imgs > 0, np.uint8(255), np.uint8(0))
-        return extract_masks(imgs, config, backgrounds=self.background(),
-                                        camera_names=self.camera_names, frame=frame)
+        if self.is_color:
+            return extract_masks(imgs, config, backgrounds=self.background(), camera_names=self.camera_names,
+                                 frame=frame)
+        masks = np.stack([binary_mask(m) for m in imgs])
+        cfg = config or SilhouetteConfig()
+        for m, cam in zip(masks, self.cameras):
+            # The checks of extracted masks that a stored mask can fail too: empty, or (nearly)
+            # all hand (a SilhouetteError naming the file; on_invalid "warn" or "ignore" in
+            # config relaxes them). A stored mask may touch the border (a tight crop).
+            if cfg.on_invalid != "ignore":
+                issues = [i for i in validate_mask(m, cam.name, frame, cfg, strict=False) if i.code != "cut_off"]
+                for iss in issues:
+                    msg = f"{self.files[(cam.name, frame)]}: {_MASK_WORDS.get(iss.code, iss.message)}"
+                    if cfg.on_invalid == "raise":
+                        raise SilhouetteError(msg)
+                    warnings.warn(msg, JaxhandWarning, stacklevel=2)
+        return masks
 
     def truth_for(self, frame: str) -> dict | None:
         """The truth of one frame as ``{"pose": {name: value}, "pose_units": {...},
@@ -279,6 +311,22 @@ def _image_kind(root: Path, cameras, files, backgrounds) -> bool:
     return kind_first[0] == 3
 
 
+#: What a failed check of a stored mask means (the messages of extracted masks speak of keys).
+_MASK_WORDS = {"empty": "the mask is empty (no hand pixel): is the hand in this camera's view?",
+               "too_large": "the mask covers most of the image: an all-white or inverted mask? (a mask is white "
+                            "where the hand is, black elsewhere)"}
+
+
+def _warn_lossy_masks(root: Path, files) -> None:
+    """One :class:`JaxhandWarning` for mask files stored as JPEG (lossy: the outline rings)."""
+    lossy = sorted({cam for (cam, _), p in files.items() if p.suffix.lower() in (".jpg", ".jpeg")})
+    if lossy:
+        n = sum(p.suffix.lower() in (".jpg", ".jpeg") for p in files.values())
+        warnings.warn(f"{root}: {n} mask file(s) of camera(s) {lossy} are JPEG: lossy compression leaves grey "
+                      "ringing along the outline (thresholded at 127, it still moves the outline by a pixel or "
+                      "so); store masks as PNG", JaxhandWarning, stacklevel=3)
+
+
 def read_capture(path, *, check_images: bool = True) -> Capture:
     """Open and validate a capture folder (see the module docstring).
 
@@ -303,6 +351,8 @@ def read_capture(path, *, check_images: bool = True) -> Capture:
         is_color = _image_kind(root, cameras, files, backgrounds)
     else:
         is_color = image_header(files[(cameras[0].name, frames[0])])[2] == 3
+    if not is_color:
+        _warn_lossy_masks(root, files)
     truth = None
     truth_path = root / "truth.json"
     if truth_path.exists():

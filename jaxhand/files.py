@@ -29,7 +29,8 @@ import numpy as np
 from .errors import CaptureError, ConfigError
 
 __all__ = [
-    "write_bytes_atomic", "write_json_atomic", "write_image_atomic", "replace_folder_atomic", "to_jsonable",
+    "write_bytes_atomic", "write_json_atomic", "write_image_atomic", "replace_folder_atomic", "writable_folder",
+    "to_jsonable",
     "read_json", "read_toml", "read_image", "image_header", "list_images", "natural_key",
     "check_keys", "finite_vector", "finite_number", "IMAGE_SUFFIXES",
 ]
@@ -109,6 +110,27 @@ def replace_folder_atomic(tmp, root) -> Path:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return root
+
+
+def writable_folder(path, what: str = "output folder") -> Path:
+    """Make sure ``path`` is a folder this process can write files into (creating it and its
+    parents), before any work whose results would go there: an existing file, a folder
+    without write permission or an unwritable parent is a :class:`CaptureError` naming
+    ``what`` (e.g. the flag)."""
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise CaptureError(f"{what} {p}: is a file, not a folder; give a folder for the results")
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=".write-test.", dir=p)
+        os.close(fd)
+        os.unlink(tmp)
+    except PermissionError:
+        raise CaptureError(f"{what} {p}: cannot write there (permission denied); give a folder you can write "
+                           "to") from None
+    except OSError as e:
+        raise CaptureError(f"{what} {p}: cannot write there ({e.strerror or e})") from None
+    return p
 
 
 def to_jsonable(obj, where: str):

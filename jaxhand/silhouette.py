@@ -40,6 +40,8 @@ __all__ = [
     "extract_mask",
     "extract_masks",
     "validate_mask",
+    "binary_mask",
+    "MASK_THRESHOLD",
     "check_frame_counts",
     "Footage",
     "open_footage",
@@ -47,6 +49,10 @@ __all__ = [
 ]
 
 VIDEO_SUFFIXES = (".avi", ".mp4", ".mov", ".mkv", ".m4v", ".webm")
+#: A mask pixel brighter than this is hand: the grey levels of a JPEG's ringing or of an
+#: antialiased outline count by their brightness. A 0/1 mask (largest value 1) counts
+#: every non-zero pixel.
+MASK_THRESHOLD = 127
 _METHODS = ("chroma", "background", "both")
 _ON_INVALID = ("raise", "warn", "ignore")
 
@@ -209,6 +215,14 @@ def clean_mask(mask, config: SilhouetteConfig | None = None) -> np.ndarray:
         fill[0] = False
         m = np.where(fill[labels], np.uint8(255), m)
     return m
+
+
+def binary_mask(image) -> np.ndarray:
+    """A stored mask (H, W) uint8 as {0, 255}: hand where the pixel is above
+    :data:`MASK_THRESHOLD`, or where it is non-zero in a 0/1 mask."""
+    m = np.asarray(image)
+    cut = 0 if m.size and int(m.max()) <= 1 else MASK_THRESHOLD
+    return np.where(m > cut, np.uint8(255), np.uint8(0))
 
 
 def validate_mask(mask, camera_name: str = "camera", frame: str | None = None,

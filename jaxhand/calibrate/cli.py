@@ -99,5 +99,5 @@ def main(argv=None) -> int:
             _print_comparison(res.cameras, args.truth, args.align)
         return 0
     except JaxhandError as e:
-        print(f"error: {e}", file=sys.stderr)
+        print(f"error: {e.for_cli()}", file=sys.stderr)
         return 2

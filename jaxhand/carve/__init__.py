@@ -45,6 +45,7 @@ from .api import carve, carve_batch, trace_count
 from .capacity import HEAD_LEVELS, default_capacity, resolve_capacity
 from .checks import workspace_bounds
 from .cli import main
+from .consistency import Consistency, ViewReport, view_consistency
 from .dense import carve_dense, carve_numpy
 from .octant import CHUNK
 from .tables import summed_area_tables
@@ -65,6 +66,9 @@ __all__ = [
     "summed_area_tables",
     "workspace_bounds",
     "trace_count",
+    "view_consistency",
+    "Consistency",
+    "ViewReport",
     # also public (used by jaxhand.field, the tests and the CLI)
     "MAX_LEVEL",
     "HEAD_LEVELS",

@@ -82,8 +82,11 @@ def check_views(diag, cameras, origin, size, where=""):
     for v, cam in enumerate(cameras):
         total, outside, seen, front = (int(x) for x in diag[v])
         if not front:
+            d = float(np.linalg.norm(np.asarray(cam.center, np.float64) - (origin + size / 2)))
+            units = (f" (the camera is {d:.3g} mm from the workspace centre: are its translations in metres? "
+                     "jaxhand's lengths are mm)") if d < size / 10 else ""
             raise CarveError(f"{where}camera {cam.name!r}: part of the {_ws_text(origin, size)} is behind or "
-                             "at the camera; shrink or move the workspace")
+                             f"at the camera{units}; shrink or move the workspace")
         if seen == 0:
             raise CarveError(f"{where}camera {cam.name!r} does not see the {_ws_text(origin, size)}")
         if outside > 0:
@@ -99,9 +102,12 @@ def check_result(vm, ngray, level, capacity, origin, size, allow_empty, where=""
         need = int(ngray[lv])
         if need > capacity[lv]:
             raise CarveError(f"{where}octree overflow at level {lv} ({size / 2 ** lv:g} mm octants): {need} GRAY "
-                             f"octants, capacity {capacity[lv]}; pass a larger capacity= (e.g. "
-                             f"capacity={suggest_capacity(need, lv, level)}) or check the masks (a mask that covers "
-                             "the whole image makes everything GRAY)")
+                             f"octants, capacity {capacity[lv]}",
+                             hint=f"pass a larger capacity= (e.g. capacity={suggest_capacity(need, lv, level)}) or "
+                                  "check the masks (a mask that covers the whole image makes everything GRAY)",
+                             cli_hint=f"give --capacity {suggest_capacity(need, lv, level)} (python -m jaxhand.carve) "
+                                      "or a lower --level, or check the masks (a mask that covers the whole image "
+                                      "makes everything GRAY)")
     if allow_empty or (np.asarray(vm.colours[-1]) >= GRAY).any():  # the usual, cheap answer
         return
     counts = count_colours(vm.colours)
@@ -123,5 +129,6 @@ def check_empty(sat, cameras, allow_empty):
     if len(empty):
         e = empty[0]
         frame = f" of frame {e[0]}" if totals.ndim == 2 else ""
-        raise SilhouetteError(f"mask of camera {cameras[e[-1]].name!r}{frame} is empty (no non-zero pixel): "
-                              "nothing to carve; pass allow_empty=True to get an empty VoxelModel")
+        raise SilhouetteError(f"mask of camera {cameras[e[-1]].name!r}{frame} is empty (no hand pixel): "
+                              "nothing to carve", hint="pass allow_empty=True to get an empty VoxelModel",
+                              cli_hint="check that camera's mask file (is the hand in view?)")

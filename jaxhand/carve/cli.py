@@ -91,6 +91,6 @@ def main(argv=None) -> int:
         for fr in frames:
             _carve_frame(cap, fr, a, center, size, len(frames) > 1)
     except JaxhandError as e:
-        print(f"error: {e}", file=sys.stderr)
+        print(f"error: {e.for_cli()}", file=sys.stderr)
         return 2
     return 0

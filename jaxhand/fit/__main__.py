@@ -29,7 +29,7 @@ from tqdm import tqdm
 from ..capture import read_capture
 from ..config import load_config
 from ..errors import JaxhandError
-from ..files import write_json_atomic
+from ..files import writable_folder, write_json_atomic
 from ..hand import DOF_NAMES, TIP_NAMES, default_hand, export_mesh, fingertips, joint_positions, mirror_hand
 from ..hand.profile import load_profile, save_profile
 from ..sim import base_pose, default_scene, named_pose, render_silhouettes
@@ -68,6 +68,13 @@ def _parse(argv):
                     help="the hand's side: right, left, or auto (fit both, keep the one whose silhouettes "
                     "agree better with the masks). Default: the --hand profile's side; else auto on captures "
                     "without --init, right otherwise")
+    ap.add_argument("--drop-view", action="append", default=[], metavar="CAMERA",
+                    help="leave this camera out of the fit (repeat for more)")
+    ap.add_argument("--drop-disagreeing", action="store_true",
+                    help="leave out the views that disagree with the others (the check before every fit)")
+    ap.add_argument("--no-view-check", action="store_true",
+                    help="skip the check that the views agree with each other (faster; a disagreeing view is then "
+                    "found only by the fitted model's per-view IoU)")
     ap.add_argument("--save-mesh", action="store_true", help="write the fitted hand as <frame>.ply")
     ap.add_argument("--overlay", action="store_true", help="write <frame>_overlay.png (model outline over each view)")
     ap.add_argument("--track", action="store_true", help="fit the frames in order, each warm-started "
@@ -80,21 +87,57 @@ def _parse(argv):
                     "and write <out>/hand_profile.json (see jaxhand.fit.shape)")
     ap.add_argument("--segments", choices=SEGMENT_MODES, default="digit",
                     help="--calibrate-shape: one length per digit (open hands) or per bone (bent fingers too)")
+    ap.add_argument("--calibrate-frames", type=int, default=1, metavar="K",
+                    help="--track --calibrate-shape: calibrate on the first K tracked frames whose fit is an open "
+                    "hand, then track on with that profile (default 1)")
     ap.add_argument("--quiet", action="store_true")
     return ap.parse_args(argv)
 
 
 def _frames(names, spec):
+    """The frames ``--frames`` names: all, ``a:b`` (a Python slice of the frame list), or a
+    comma-separated list of names; an empty selection is an error."""
+    names = list(names)
     if not spec:
-        return list(names)
+        return names
     if ":" in spec and "," not in spec:
-        a, b = spec.split(":")
-        return list(names)[int(a or 0): int(b) if b else None]
+        parts = spec.split(":")
+        try:
+            if len(parts) != 2:
+                raise ValueError
+            a, b = (int(p) if p.strip() else None for p in parts)
+        except ValueError:
+            raise JaxhandError(f"--frames {spec!r}: a range is two whole numbers a:b (either may be left out, "
+                               f"e.g. 0:10 or 5:); the capture has {len(names)} frame(s)") from None
+        out = names[a:b]
+        if not out:
+            raise JaxhandError(f"--frames {spec!r} selects no frame: the capture has {len(names)} frame(s), "
+                               f"indices 0..{len(names) - 1}")
+        return out
     want = [s.strip() for s in spec.split(",") if s.strip()]
+    if not want:
+        raise JaxhandError(f"--frames {spec!r} names no frame")
     missing = [w for w in want if w not in names]
     if missing:
-        raise JaxhandError(f"--frames: unknown frame(s) {missing}; the capture has {list(names)[:8]}...")
+        raise JaxhandError(f"--frames: unknown frame(s) {missing}; the capture has {names[:8]}"
+                           + ("..." if len(names) > 8 else ""))
     return want
+
+
+def _check_flags(args):
+    """Every numeric flag in range and the output folder writable, before any work (a
+    compile or a fit) starts: 0 is an error where it is not a valid value, never "not
+    given"."""
+    for flag, v, lo, hi in (("--level", args.level, 1, 9), ("--field-level", args.field_level, 1, 9),
+                            ("--iterations", args.iterations, 1, None)):
+        if v is not None and (v < lo or (hi is not None and v > hi)):
+            raise JaxhandError(f"{flag} {v}: must be {lo}..{hi}" if hi else f"{flag} {v}: must be >= {lo}")
+    if args.level is not None and args.field_level is not None and args.field_level > args.level:
+        raise JaxhandError(f"--field-level {args.field_level} is finer than --level {args.level}: the field "
+                           "is built from the octree, so its level can be at most the octree's")
+    if args.smooth < 0:
+        raise JaxhandError(f"--smooth {args.smooth}: must be >= 0")
+    writable_folder(args.out, "--out")
 
 
 class _Job(NamedTuple):
@@ -117,23 +160,29 @@ def main(argv=None) -> int:
     try:
         return _run(args)
     except JaxhandError as e:
-        print(f"error: {e}", file=sys.stderr)
+        print(f"error: {e.for_cli()}", file=sys.stderr)
         return 2
 
 
 def _run(args) -> int:
+    _check_flags(args)
+    init = _read_init(args.init)
     cfg = load_config(args.config)
     fs = _fit_settings(args, cfg.fit)
     model = load_profile(args.hand).model() if args.hand else default_hand()
     # The side: as asked; else a profile's own; else found (both fitted) where nothing is known.
     side = args.side or (None if args.hand else ("auto" if args.capture and args.init is None else fs.side))
-    fs = dataclasses.replace(fs, side=side)
+    fs = dataclasses.replace(fs, side=side, drop_views=tuple(args.drop_view),
+                             drop_disagreeing=args.drop_disagreeing or fs.drop_disagreeing,
+                             check_views=fs.check_views and not args.no_view_check)
     out = Path(args.out)
     if args.capture:
         model, cams, frames, load, known_base, source, fs = _capture_source(args, model, fs)
     else:
         model, cams, frames, load, known_base, source = _scene_source(args, cfg)
-    init = _read_init(args.init)
+    unknown = [v for v in args.drop_view if v not in [c.name for c in cams]]
+    if unknown:
+        raise JaxhandError(f"--drop-view {unknown[0]}: no such camera; the cameras are {[c.name for c in cams]}")
     fs = dataclasses.replace(fs, paper=dataclasses.replace(fs.paper, freeze_wrist=known_base),
                              lm=dataclasses.replace(fs.lm, freeze_wrist=known_base))
     if not args.quiet:
@@ -153,13 +202,13 @@ def _fit_settings(args, fs):
     """The config's fit settings with the command line's overrides."""
     if args.method:
         fs = dataclasses.replace(fs, method=args.method)
-    if args.level:
+    if args.level is not None:
         fs = dataclasses.replace(fs, level=args.level)
-    if args.field_level:
+    if args.field_level is not None:
         fs = dataclasses.replace(fs, field_level=args.field_level)
     if args.objective:
         fs = dataclasses.replace(fs, lm=dataclasses.replace(fs.lm, objective=args.objective))
-    if args.iterations:
+    if args.iterations is not None:
         fs = dataclasses.replace(fs, paper=dataclasses.replace(fs.paper, max_iter=args.iterations),
                                  lm=dataclasses.replace(fs.lm, max_steps=args.iterations))
     return fs
@@ -207,7 +256,10 @@ def _read_init(path):
         doc = json.loads(Path(path).read_text())
     except (OSError, ValueError) as e:
         raise JaxhandError(f"--init {path}: cannot read pose JSON: {e}") from None
-    return pose_from_dict(doc.get("pose", doc))
+    if not isinstance(doc, dict) or not isinstance(doc.get("pose", doc), dict):
+        raise JaxhandError(f"--init {path}: expected a JSON object {{\"pose\": {{DOF name: value}}}} (degrees, "
+                           f"mm; as a result file holds it), got a {type(doc).__name__}")
+    return pose_from_dict(doc.get("pose", doc), where=f"--init {path}: pose")
 
 
 def _start_pose(args, job: _Job, masks):
@@ -283,18 +335,23 @@ def _run_track(args, job: _Job) -> int:
 
     # As for single frames: the wrist is fitted unless --init gives a known base (and no
     # --free-wrist); a hand that moves needs --free-wrist.
-    results = track(gen(), job.cams, init, fs, TrackSettings(smooth=args.smooth, free_wrist=not job.known_base),
-                    model=model, on_frame=on_frame)
+    ts = TrackSettings(smooth=args.smooth, free_wrist=not job.known_base,
+                       calibrate_frames=args.calibrate_frames if args.calibrate_shape else 0)
+    results = track(gen(), job.cams, init, fs, ts, model=model, on_frame=on_frame,
+                    shape_settings=ShapeSettings(segments=args.segments))
     if bar is not None:
         bar.close()
+    shape = next((f.shape for f in results if f.shape is not None), None)
     errs = []
     for f in results:
+        mdl = shape.model if f.calibrated_on else model  # the frames after the calibration: its hand
         # The quality report, after the run (its rendering is not part of the tracking rate).
-        q = assess(model, np.asarray(f.result.pose), masks.pop(f.name), job.cams, ok=bool(f.result.ok),
+        q = assess(mdl, np.asarray(f.result.pose), masks.pop(f.name), job.cams, ok=bool(f.result.ok),
                    thresholds=fs.quality)
-        doc = _result_doc(model, dataclasses.replace(f.result, quality=q), truths.get(f.name), f.name, fs)
+        doc = _result_doc(mdl, dataclasses.replace(f.result, quality=q), truths.get(f.name), f.name, fs)
         doc["reinitialised"] = f.reinitialised
         doc["lost_reason"] = f.reason
+        doc["calibrated_on"] = list(f.calibrated_on)
         if "errors" in doc:
             errs.append(doc["errors"]["mean_deg"])
         write_json_atomic(job.out / f"{f.name}.json", doc)
@@ -308,10 +365,31 @@ def _run_track(args, job: _Job) -> int:
         print(f"tracked {len(results)} frames: {rate}, {n_re} (re)initialisation(s)"
               + (f", mean joint error {np.mean(errs):.2f} deg" if errs else ""))
         print(f"wrote {len(results)} result file(s) to {job.out}/")
+    if args.calibrate_shape:
+        return _write_tracked_profile(args, job, shape, results)
+    return 0 if all(f.result.ok for f in results) else 1
+
+
+def _write_tracked_profile(args, job: _Job, shape, results) -> int:
+    """``--track --calibrate-shape``: write the profile calibrated inside tracking."""
+    if shape is None:
+        n = sum(1 for f in results if f.result.ok)
+        print(f"error: --calibrate-shape: fewer than {args.calibrate_frames} tracked frame(s) were an open hand "
+              f"({n} fitted); no profile written", file=sys.stderr)
+        return 1
+    path = save_profile(job.out / "hand_profile.json", shape.profile)
+    if not args.quiet:
+        print(f"calibrated on frame(s) {', '.join(shape.profile.calibration['frame_names'])}; the later frames "
+              "were tracked with that hand:")
+        for line in describe(shape):
+            print("  " + line)
+        print(f"wrote {path} (fit with it: --hand {path})")
     return 0 if all(f.result.ok for f in results) else 1
 
 
 def _run_calibrate(args, job: _Job) -> int:
+    if args.track:  # calibration inside tracking
+        return _run_track(args, job)
     masks, truths, starts = [], [], []
     for fr in job.frames:
         m, t, _ = job.load(fr)
@@ -348,6 +426,8 @@ def _result_doc(model, res, truth, frame, fs) -> dict:
         "fingertips_mm": {n: tips[i].round(3).tolist() for i, n in enumerate(TIP_NAMES)},
         "joints_mm": {n: joints[i].round(3).tolist() for i, n in enumerate(model.bone_names)},
         "side": model.side, "quality": res.quality.to_dict() if res.quality is not None else None,
+        "views": {"consistency": res.consistency.to_dict() if res.consistency is not None else None,
+                  "dropped": list(res.dropped)},
         "inside_rate": float(res.inside_rate), "iterations": it,
         "time_ms": {k: round(float(v), 3) for k, v in res.time_ms.items()},
         "trace": {"cost": np.asarray(res.trace_cost)[: it + 1].round(5).tolist(),
@@ -371,6 +451,10 @@ def _print_row(d):
          f"inside {d['inside_rate']:.3f}  "
          + (f"init {t['init']:.0f} ms  " if t.get("init") else "")
          + f"carve {t['carve']:.1f} ms  field {t['field']:.1f} ms  fit {t['fit']:.1f} ms  total {t['total']:.1f} ms")
+    if q["reasons"]:
+        s += "\n      " + "; ".join(q["reasons"])
+    if d["views"]["dropped"]:
+        s += f"\n      views left out of the fit: {d['views']['dropped']}"
     if "errors" in d:
         e = d["errors"]
         s += f"\n      error mean {e['mean_deg']:.2f} deg, max {e['max_deg']:.2f} deg, fingertips {e['fingertips_mm']:.2f} mm"

@@ -22,6 +22,8 @@ import numpy as np
 
 from ..camera import Camera
 from ..carve import carve
+from ..carve.consistency import view_consistency
+from ..errors import FitError
 from ..field import build_field
 from ..hand import HandModel, default_hand, mirror_hand, skin
 from .coverage import make_coverage
@@ -103,9 +105,11 @@ def fit_frame(masks, cameras: Sequence[Camera], init_pose=None, settings: FitSet
     ``failed``), never silently; an unusable frame (empty masks, hand outside the
     workspace) raises a :class:`jaxhand.JaxhandError`.
     """
-    masks = np.asarray(masks)
+    masks = masks_all = np.asarray(masks)
+    cameras_all = list(cameras)
     hands = hands_for(settings, model)
-    times = {"silhouettes": float(time_silhouettes_ms), "init": 0.0, "fit": 0.0, "quality": 0.0}
+    times = {"silhouettes": float(time_silhouettes_ms), "views": 0.0, "init": 0.0, "fit": 0.0, "quality": 0.0}
+    masks, cameras, cons, dropped = _checked_views(masks_all, cameras_all, settings, times)
     wrist_free = settings.lm.freeze_wrist is False if settings.method == "lm" else not settings.paper.freeze_wrist
     if init_pose is None:
         starts = _located(masks, cameras, settings, hands, times)
@@ -117,14 +121,56 @@ def fit_frame(masks, cameras: Sequence[Camera], init_pose=None, settings: FitSet
     times.update(t)
     cov = make_coverage(masks, cameras, settings.center) if (
         settings.method == "lm" and needs_coverage("lm", settings.lm)) else None
-    best = _fit_starts(starts, field, cov, masks, cameras, settings, times)
+    best = _fit_starts(starts, field, cov, masks, cameras, settings, times, cons)
     if init_pose is not None and wrist_free and best.quality.flag != "good":
         # A start that does not explain the silhouettes (turned end for end, mirrored, far
         # off): where the wrist may move, the global initialisation gets its chance too.
-        alt = _fit_starts(_located(masks, cameras, settings, hands, times), field, cov, masks, cameras, settings, times)
+        alt = _fit_starts(_located(masks, cameras, settings, hands, times), field, cov, masks, cameras, settings,
+                          times, cons)
         best = alt if _better(alt, best) else best
+    late = [c for c in best.quality.disagreeing if c not in dropped]
+    if settings.drop_disagreeing and late and len(cameras) - len(late) >= 2:
+        # A view the fitted model explains far worse than the others (a mask of another frame
+        # carves little away, so only the fit shows it): fit again without it.
+        again = dataclasses.replace(settings, check_views=False, drop_views=tuple(dropped) + tuple(late))
+        best, vm = fit_frame(masks_all, cameras_all, init_pose, again, model=model,
+                             time_silhouettes_ms=time_silhouettes_ms)
+        t = {k: v + (0.0 if k in ("silhouettes", "total") else times.get(k, 0.0)) for k, v in best.time_ms.items()}
+        t["total"] = sum(v for k, v in t.items() if k != "total")
+        return dataclasses.replace(best, consistency=cons, quality=_with_notes(best.quality, late), time_ms=t), vm
     times["total"] = sum(times.values())
-    return dataclasses.replace(best, time_ms=times), vm
+    return dataclasses.replace(best, time_ms=times, consistency=cons, dropped=dropped), vm
+
+
+def _with_notes(q, views):
+    """``q`` with ``views`` named disagreeing (and the flag at best doubtful)."""
+    notes = tuple(f"view {c!r} disagreed with the fitted model and was left out" for c in views)
+    return dataclasses.replace(q, flag="failed" if q.flag == "failed" else "doubtful", reasons=q.reasons + notes,
+                               disagreeing=tuple(q.disagreeing) + tuple(views))
+
+
+def _checked_views(masks, cameras, settings: FitSettings, times):
+    """The views' agreement (when ``settings.check_views``) and the views the fit keeps:
+    ``(masks, cameras, consistency or None, dropped names)``."""
+    t0 = time.perf_counter()
+    names = [c.name for c in cameras]
+    unknown = [v for v in settings.drop_views if v not in names]
+    if unknown:
+        raise FitError(f"drop_views: no camera {unknown[0]!r}; the cameras are {names}",
+                       cli_hint=f"--drop-view: the cameras are {names}")
+    cons = None
+    if settings.check_views and len(cameras) >= 3:
+        cons = view_consistency(masks, cameras, level=min(settings.level, 6), center=settings.center,
+                                size=settings.size)
+    drop = set(settings.drop_views) | (set(cons.disagreeing) if cons is not None and settings.drop_disagreeing
+                                       else set())
+    times["views"] += elapsed_ms(t0)
+    if not drop:
+        return masks, cameras, cons, ()
+    keep = [i for i, n in enumerate(names) if n not in drop]
+    if len(keep) < 2:
+        raise FitError(f"dropping the views {sorted(drop)} leaves {len(keep)} of {len(names)}; a fit needs two")
+    return masks[keep], [cameras[i] for i in keep], cons, tuple(n for n in names if n in drop)
 
 
 def _free_wrist(settings: FitSettings) -> FitSettings:
@@ -140,7 +186,7 @@ def _located(masks, cameras, settings, hands, times) -> list:
     return out
 
 
-def _fit_starts(starts, field, cov, masks, cameras, settings: FitSettings, times) -> FitResult:
+def _fit_starts(starts, field, cov, masks, cameras, settings: FitSettings, times, cons=None) -> FitResult:
     """The method from every ``(hand, start)``; the fit that explains the silhouettes best,
     with its quality report. Fit and quality times are added into ``times``."""
     best = None
@@ -153,7 +199,8 @@ def _fit_starts(starts, field, cov, masks, cameras, settings: FitSettings, times
         jax.block_until_ready(res.pose)
         times["fit"] += elapsed_ms(t0)
         t0 = time.perf_counter()
-        q = assess(hand, np.asarray(res.pose), masks, cameras, ok=bool(res.ok), thresholds=settings.quality)
+        q = assess(hand, np.asarray(res.pose), masks, cameras, ok=bool(res.ok), thresholds=settings.quality,
+                   consistency=cons)
         times["quality"] += elapsed_ms(t0)
         res = dataclasses.replace(res, quality=q, side=hand.side)
         if _better(res, best):

@@ -61,12 +61,15 @@ class ViewAgreement:
 @dataclasses.dataclass(frozen=True)
 class Quality:
     """A frame's quality: ``flag`` (good / doubtful / failed), the per-view agreement, the
-    mean IoU, and the ``reasons`` for a flag other than good."""
+    mean IoU, the ``reasons`` for a flag other than good, and the views that disagree with
+    the others (before the fit, :mod:`jaxhand.carve.consistency`; after it, a view the
+    fitted model explains far worse than the rest)."""
 
     flag: str
     views: tuple
     iou_mean: float
     reasons: tuple = ()
+    disagreeing: tuple = ()
 
     @property
     def iou_min(self) -> float:
@@ -76,7 +79,7 @@ class Quality:
         """The result file's ``quality`` object."""
         return {"flag": self.flag, "iou_mean": round(self.iou_mean, 4), "iou_min": round(self.iou_min, 4),
                 "unexplained_max": round(max((v.unexplained for v in self.views), default=1.0), 4),
-                "reasons": list(self.reasons),
+                "reasons": list(self.reasons), "disagreeing_views": list(self.disagreeing),
                 "views": {v.camera: {"iou": round(v.iou, 4), "unexplained": round(v.unexplained, 4),
                                      "excess": round(v.excess, 4)} for v in self.views}}
 
@@ -122,22 +125,38 @@ def view_agreement(model: HandModel, pose, masks, cameras: Sequence[Camera], *, 
     return tuple(out)
 
 
+#: A view whose IoU with the fitted model is this far below the median of the others'
+#: disagrees with them (its mask, its calibration or its timing).
+OUTLIER_IOU = 0.15
+
+
 def assess(model: HandModel, pose, masks, cameras: Sequence[Camera], *, ok: bool = True,
-           thresholds: QualityThresholds = QualityThresholds(), step: int = 2, forearm: bool = True) -> Quality:
+           thresholds: QualityThresholds = QualityThresholds(), step: int = 2, forearm: bool = True,
+           consistency=None) -> Quality:
     """The :class:`Quality` of a fit at ``pose`` (31,) of ``masks`` (N, H, W); ``ok``: the
-    fitter's own verdict (False: NaN, so ``failed``)."""
+    fitter's own verdict (False: NaN, so ``failed``); ``consistency``: the views' agreement
+    before the fit (:func:`jaxhand.carve.view_consistency`): a disagreeing view there makes
+    the frame doubtful at best."""
     th = thresholds
     if not ok or not np.all(np.isfinite(np.asarray(pose))):
         return Quality("failed", (), 0.0, ("the fit ended in NaN",))
     views = view_agreement(model, pose, masks, cameras, step=step, forearm=forearm)
+    before = tuple(consistency.disagreeing) if consistency is not None else ()
+    after = tuple(v.camera for v in views if len(views) > 2 and v.iou < np.median(
+        [u.iou for u in views if u is not v]) - OUTLIER_IOU)
+    dis = before + tuple(c for c in after if c not in before)
+    notes = [f"view {c!r} disagrees with the other views (before the fit)" for c in before]
+    notes += [f"view {c!r} disagrees with the fitted model (IoU {next(v.iou for v in views if v.camera == c):.2f}, "
+              "far below the other views')" for c in after if c not in before]
     mean = float(np.mean([v.iou for v in views]))
     failed = [f"view {v.camera!r}: IoU {v.iou:.2f} < {th.failed_iou:g}" for v in views if v.iou < th.failed_iou]
     failed += [f"view {v.camera!r}: {v.unexplained:.0%} of the mask unexplained" for v in views
                if v.unexplained > th.failed_unexplained]
     if failed:
-        return Quality("failed", views, mean, tuple(failed))
+        return Quality("failed", views, mean, tuple(failed + notes), dis)
     reasons = [f"mean IoU {mean:.2f} < {th.good_iou:g}"] if mean < th.good_iou else []
     reasons += [f"view {v.camera!r}: IoU {v.iou:.2f} < {th.doubtful_iou:g}" for v in views if v.iou < th.doubtful_iou]
     reasons += [f"view {v.camera!r}: {v.unexplained:.0%} of the mask unexplained" for v in views
                 if v.unexplained > th.doubtful_unexplained]
-    return Quality("doubtful" if reasons else "good", views, mean, tuple(reasons))
+    reasons += notes
+    return Quality("doubtful" if reasons else "good", views, mean, tuple(reasons), dis)

@@ -51,7 +51,9 @@ class FitResult(_Traced):
     static field: the times differ from frame to frame); ``quality``: how far the fit
     explains the silhouettes (a :class:`jaxhand.fit.quality.Quality`, set by
     :func:`jaxhand.fit.fit_frame`; ``None`` from the bare fitters); ``side``: the hand's side
-    (``""`` where the caller chose the model).
+    (``""`` where the caller chose the model); ``consistency``: the views' agreement before
+    the fit (:class:`jaxhand.carve.consistency.Consistency`, or ``None``); ``dropped``: the
+    camera names left out of the fit.
     """
 
     inside_rate: Any
@@ -61,6 +63,8 @@ class FitResult(_Traced):
     time_ms: dict = eqx.field(default_factory=dict)
     quality: Any = None
     side: str = eqx.field(static=True, default="")
+    consistency: Any = None
+    dropped: tuple = eqx.field(static=True, default=())
 
     def named_pose(self) -> dict:
         """The pose as ``{DOF name: value}`` in degrees / mm."""

@@ -196,7 +196,11 @@ class FitSettings:
     default, the octree's level up to 8, i.e. 2 mm cells for the 512 mm cube; a coarser
     field is faster to build, see docs/fitting.md); ``side``: the hand's side, ``"right"``,
     ``"left"``, ``"auto"`` (fit both and keep the one whose silhouettes agree better with
-    the masks) or ``None`` (the model's own side: right for the default hand); ``paper``/``lm``: the methods' own settings; ``init``: the global
+    the masks) or ``None`` (the model's own side: right for the default hand);
+    ``check_views``: test the views' agreement before the fit
+    (:func:`jaxhand.carve.view_consistency`; a disagreeing view makes the frame doubtful at
+    best); ``drop_views``: camera names left out of the fit; ``drop_disagreeing``: leave out
+    the views the check finds disagreeing too; ``paper``/``lm``: the methods' own settings; ``init``: the global
     initialisation of a frame without a start pose (:class:`InitSettings`); ``quality``:
     the thresholds of the result's quality flag (:class:`QualityThresholds`)."""
 
@@ -206,6 +210,9 @@ class FitSettings:
     size: float = WORKSPACE_SIZE_MM
     field_level: int | None = None
     side: str | None = None
+    check_views: bool = True
+    drop_views: tuple = ()
+    drop_disagreeing: bool = False
     paper: PaperSettings = PaperSettings()
     lm: LMSettings = LMSettings()
     init: InitSettings = InitSettings()
@@ -214,6 +221,8 @@ class FitSettings:
     def __post_init__(self):
         if self.method not in METHODS:
             raise FitError(f"unknown method {self.method!r}; expected one of {METHODS}")
+        if not isinstance(self.drop_views, tuple) or not all(isinstance(v, str) for v in self.drop_views):
+            raise FitError(f"drop_views must be a tuple of camera names, got {self.drop_views!r}")
         if self.side is not None and self.side not in SIDES:
             raise FitError(f"side must be one of {SIDES} (or None: the model's own), got {self.side!r}")
         if not (1 <= int(self.level) <= 9):
@@ -232,7 +241,11 @@ class TrackSettings:
     lost; ``lost_cost``: or whose final cost exceeds this multiple of the running median
     (over the last 20 tracked frames, once 3 are known); ``lost_jump_deg``: or whose largest
     finger joint change exceeds this; ``free_wrist``: fit the wrist too (on by default: a
-    tracked hand moves); ``prefetch``: frames carved ahead in a background thread (0: none)."""
+    tracked hand moves); ``prefetch``: frames carved ahead in a background thread (0: none);
+    ``calibrate_frames``: calibrate the hand's shape (:func:`jaxhand.fit.shape.calibrate_shape`)
+    on the first this many tracked frames whose fit is an open hand, then go on with that
+    profile (0: off); ``open_deg``: a fit is an open hand when none of the fingers' flexions
+    (MP, PIP, DIP) exceeds this (degrees)."""
 
     smooth: float = 0.1
     curl: float = 0.12
@@ -243,8 +256,13 @@ class TrackSettings:
     lost_jump_deg: float = 45.0
     free_wrist: bool = True
     prefetch: int = 1
+    calibrate_frames: int = 0
+    open_deg: float = 20.0
 
     def __post_init__(self):
+        if self.calibrate_frames < 0 or self.open_deg <= 0:
+            raise FitError(f"TrackSettings: calibrate_frames must be >= 0 and open_deg > 0, got "
+                           f"{self.calibrate_frames}, {self.open_deg}")
         if self.steps < 1 or self.hyp_steps < 1:
             raise FitError(f"TrackSettings: steps and hyp_steps must be >= 1, got {self.steps}, {self.hyp_steps}")
         if not (0.0 <= self.curl < 1.0):
@@ -279,9 +297,9 @@ class ShapeSettings:
     fit_thumb: bool = True
     refit: bool = True
     w_knuckle_x: float = 1.0
-    w_knuckle_y: float = 0.2
-    w_thumb_base: float = 0.1
-    w_thumb_axes: float = 0.1
+    w_knuckle_y: float = 0.5
+    w_thumb_base: float = 1.0
+    w_thumb_axes: float = 0.3
     rounds: int = 1
     steps: int = 40
     n_contour: int = 256

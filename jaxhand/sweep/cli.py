@@ -120,7 +120,7 @@ def main(argv=None) -> int:
         run_sweep(load_sweep_config(a.config, flag_overrides(a)), a.out, restart=a.restart)
         return 0
     except JaxhandError as e:
-        print(f"error: {e}", file=sys.stderr)
+        print(f"error: {e.for_cli()}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130

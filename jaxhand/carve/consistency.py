@@ -1,0 +1,106 @@
+"""Do the views agree? Each view's silhouette against the hull of the others.
+
+A view whose mask disagrees with the others (a calibration or synchronisation error, a mask
+of another frame, a wrong key) does two things to the voxel model: it carves away much of the
+hull the other views agree on, and its own silhouette is not explained by that hull. For
+every view ``v`` this module carves the other views alone (leave one out, at a coarse level)
+and measures
+
+* ``explained``: the fraction of ``v``'s mask covered by the projection of the others' hull
+  (about 1 for an agreeing view: the hull of any subset of the views contains the hand);
+* ``carved``: the fraction of the others' hull that ``v`` carves away (the hull of all views
+  against the hull of the others; small for an agreeing view, which trims only the hull's
+  excess).
+
+A view is *disagreeing* when its ``explained`` is below ``min_explained`` or its ``carved``
+exceeds ``max_carved`` and it is the clear worst; :func:`view_consistency` names it. The
+figures are measured on the simulated, foreign and deliberately broken captures of
+``tests/test_reliability.py`` (docs/fitting.md, "View consistency").
+
+What it holds: :class:`ViewReport`, :class:`Consistency`, :func:`view_consistency`. What it
+does not: the fitted model's agreement with each view (:mod:`jaxhand.fit.quality`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Sequence
+
+import numpy as np
+
+from ..camera import WORKSPACE_CENTER, WORKSPACE_SIZE_MM, Camera, project_numpy
+from ..errors import CarveError
+from ..render import rasterize
+from .api import carve
+from .mesh import occupancy_mesh
+
+__all__ = ["ViewReport", "Consistency", "view_consistency"]
+
+
+@dataclasses.dataclass(frozen=True)
+class ViewReport:
+    """One view against the others: ``explained`` (fraction of its mask inside the others'
+    projected hull) and ``carved`` (fraction of the others' hull it carves away)."""
+
+    camera: str
+    explained: float
+    carved: float
+
+
+@dataclasses.dataclass(frozen=True)
+class Consistency:
+    """The views' agreement in one frame: a :class:`ViewReport` per view and the names of
+    the disagreeing views (``()`` when they agree)."""
+
+    views: tuple
+    disagreeing: tuple = ()
+
+    def to_dict(self) -> dict:
+        return {"disagreeing": list(self.disagreeing),
+                "views": {v.camera: {"explained": round(v.explained, 4), "carved": round(v.carved, 4)}
+                          for v in self.views}}
+
+
+def _hull_image(vm, cam: Camera, step: int) -> np.ndarray:
+    """The projection of a voxel model's occupied voxels into ``cam`` (every ``step``-th
+    pixel centre), as a bool image."""
+    h, w = -(-cam.height // step), -(-cam.width // step)
+    occ = vm.occupancy()
+    if not occ.any():
+        return np.zeros((h, w), bool)
+    mesh = occupancy_mesh(occ, np.asarray(vm.origin, np.float64), vm.voxel_size)
+    uv, z = project_numpy(cam, np.asarray(mesh.vertices, np.float64))
+    if np.any(z <= 1.0):
+        return np.ones((h, w), bool)  # a camera inside the hull sees it everywhere
+    return rasterize(uv / step, np.asarray(mesh.faces), w, h, cull=False) > 0
+
+
+def view_consistency(masks, cameras: Sequence[Camera], *, level: int = 6, center=WORKSPACE_CENTER,
+                     size: float = WORKSPACE_SIZE_MM, min_explained: float = 0.85, max_carved: float = 0.5,
+                     step: int = 2) -> Consistency:
+    """Leave-one-out agreement of every view with the others (see the module): ``masks``
+    (N, H, W) {0, 255}, N >= 3 cameras; carving at ``level`` (coarse: the test is of
+    agreement, not of detail). Views whose ``explained`` falls below ``min_explained`` or
+    whose ``carved`` exceeds ``max_carved`` are named disagreeing, worst first, at most one
+    fewer than there are views minus two (two views are needed to carve the others)."""
+    masks = np.asarray(masks)
+    n = len(cameras)
+    if masks.ndim != 3 or len(masks) != n:
+        raise CarveError(f"view_consistency: masks must be (N, H, W) for the {n} cameras, got {masks.shape}")
+    if n < 3:
+        return Consistency(tuple(ViewReport(c.name, 1.0, 0.0) for c in cameras))
+    full = carve(masks, cameras, level=level, center=center, size=size, allow_empty=True).n_occupied
+    reports = []
+    for v in range(n):
+        keep = [u for u in range(n) if u != v]
+        vm = carve(masks[keep], [cameras[u] for u in keep], level=level, center=center, size=size,
+                   allow_empty=True)
+        m = masks[v][::step, ::step] > 0
+        hull = _hull_image(vm, cameras[v], step)[: m.shape[0], : m.shape[1]]
+        nm = max(int(np.count_nonzero(m)), 1)
+        explained = float(np.count_nonzero(m & hull)) / nm
+        others = max(vm.n_occupied, 1)
+        reports.append(ViewReport(cameras[v].name, explained, float(max(0.0, 1.0 - full / others))))
+    bad = [r for r in reports if r.explained < min_explained or r.carved > max_carved]
+    bad.sort(key=lambda r: (r.explained, -r.carved))
+    return Consistency(tuple(reports), tuple(r.camera for r in bad[: max(0, n - 3) or 1]))
