@@ -284,7 +284,9 @@ class ShapeSettings:
     :class:`LMSettings`' defaults; ``w_shape``: the length factors' prior (per percent away
     from the scale); ``free_wrist``: fit the wrist's 6 DOF (default; off when the hand base
     is known); ``fit_knuckles``: estimate each finger's knuckle (MP) offset in the palm
-    plane, ``fit_thumb``: the thumb base's offset and axes; their priors toward the
+    plane, ``fit_thumb``: the thumb base's offset and axes; ``w_palm``: the prior of the
+    palm's width and its metacarpals' length factors (per percent away from the scale: the
+    wrist end of a silhouette is a cut, not the palm's outline); the offsets' priors toward the
     template: ``w_knuckle_x`` (distal; an open hand does not show it), ``w_knuckle_y``,
     ``w_thumb_base`` (per mm), ``w_thumb_axes`` (per degree); ``refit``: start each frame's
     pose from the multi-start pose fit (:func:`~jaxhand.fit.api.fit_frame`, the template)
@@ -296,6 +298,7 @@ class ShapeSettings:
     fit_knuckles: bool = True
     fit_thumb: bool = True
     refit: bool = True
+    w_palm: float = 0.05
     w_knuckle_x: float = 1.0
     w_knuckle_y: float = 0.5
     w_thumb_base: float = 1.0

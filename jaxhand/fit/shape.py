@@ -55,7 +55,7 @@ import optimistix as optx
 from ..camera import Camera, project
 from ..errors import FitError
 from ..hand import FINGERS, N_DOF, HandModel, default_hand, skin
-from ..hand.profile import LENGTH_BONES, N_LENGTH, HandProfile, ShapeParams, hand_dims, reshape
+from ..hand.profile import LENGTH_BONES, N_LENGTH, THUMB_AXES, HandProfile, ShapeParams, hand_dims, reshape
 from .api import fit_frame
 from .coverage import contour_samples, mm_per_px, stack_cameras
 from .pose import check_pose, free_dofs
@@ -73,6 +73,9 @@ _TANGENTIAL = 0.25
 _SIL_SLACK = 1.0
 #: The length factors' prior is per percent.
 _PERCENT = 100.0
+#: After the scale, palm width and length groups, the parameter vector holds the knuckle
+#: offsets (4 x 2, mm), the thumb base's (3, mm) and the thumb's base axes (3, rad).
+_N_OFFSETS = 8 + 3 + 3
 
 
 def shape_groups(segments: str) -> tuple[tuple[str, tuple[str, ...]], ...]:
@@ -197,7 +200,9 @@ def _bilinear(img, uv):
 class ShapeWeights(eqx.Module):
     """The joint solve's weights (traced): ``sil``, ``cover`` (per mm), the pose terms'
     ``limit``, ``prior``, ``couple`` (per degree, as :class:`~jaxhand.fit.objective.Weights`'),
-    ``shape`` (per percent) and ``cap`` the coverage cap (mm)."""
+    ``shape`` (1 + G,) the palm width's and each length group's prior (per percent),
+    ``knuckle`` (2,) along x and y, ``thumb_base`` (per mm),
+    ``thumb_axes`` (per degree) and ``cap`` the coverage cap (mm)."""
 
     sil: jnp.ndarray
     cover: jnp.ndarray
@@ -205,13 +210,20 @@ class ShapeWeights(eqx.Module):
     prior: jnp.ndarray
     couple: jnp.ndarray
     shape: jnp.ndarray
+    knuckle: jnp.ndarray
+    thumb_base: jnp.ndarray
+    thumb_axes: jnp.ndarray
     cap: jnp.ndarray
 
     @classmethod
     def of(cls, s: ShapeSettings) -> "ShapeWeights":
         f = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
-        return cls(f(s.w_sil), f(s.w_cover), f(s.w_limit), f(s.w_prior), f(s.w_couple), f(s.w_shape),
-                   f(s.cover_cap_mm))
+        # The palm's own factors (its width, the metacarpals' lengths) have the palm's
+        # prior, every other length group the lengths' (per percent).
+        palm = [any(b.endswith("_meta") and b != "thumb_meta" for b in bones) for _, bones in shape_groups(s.segments)]
+        shape = [s.w_palm] + [s.w_palm if p else s.w_shape for p in palm]
+        return cls(f(s.w_sil), f(s.w_cover), f(s.w_limit), f(s.w_prior), f(s.w_couple), f(shape),
+                   f((s.w_knuckle_x, s.w_knuckle_y)), f(s.w_thumb_base), f(s.w_thumb_axes), f(s.cover_cap_mm))
 
 
 class _Args(eqx.Module):
@@ -220,13 +232,28 @@ class _Args(eqx.Module):
     base: jnp.ndarray  # (F, 31) poses the free DOFs are written into
     prior: jnp.ndarray  # (F, 31) start poses of the pose prior
     G: jnp.ndarray  # (19, G) length groups
-    mask: jnp.ndarray  # (2 + G,) 1 for the shape parameters this stage solves for
+    mask: jnp.ndarray  # (2 + G + 14,) 1 for the shape parameters this stage solves for
     w: ShapeWeights
 
 
+def _params_from(th, G) -> ShapeParams:
+    """The :class:`ShapeParams` of a parameter vector ``th`` (2 + G + 14,) with length
+    groups ``G`` (19, G)."""
+    g = G.shape[1]
+    k = 2 + g
+    return ShapeParams(th[0], th[1], G @ th[2:k], th[k:k + 8].reshape(4, 2), th[k + 8:k + 11], th[k + 11:k + 14])
+
+
 def _params_of(theta, args: _Args) -> ShapeParams:
-    th = theta * args.mask
-    return ShapeParams(th[0], th[1], args.G @ th[2:])
+    return _params_from(theta * args.mask, args.G)
+
+
+def _shape_prior(theta, args: _Args):
+    """The weak priors toward the template: the length groups per percent, the knuckle
+    and thumb-base offsets per mm, the thumb's axes per degree."""
+    w, k = args.w, 2 + args.G.shape[1]
+    return jnp.concatenate([w.shape * _PERCENT * theta[1:k], (w.knuckle * theta[k:k + 8].reshape(4, 2)).reshape(-1),
+                            w.thumb_base * theta[k + 8:k + 11], w.thumb_axes * jnp.degrees(theta[k + 11:k + 14])])
 
 
 def _frame_residuals(model, pose, start, dt, contour, normal, args: _Args):
@@ -258,7 +285,7 @@ def _residuals(y, args: _Args, *, free):
     poses = args.base.at[:, jnp.asarray(free)].set(X)
     r = jax.vmap(lambda p, s, dt, c, n: _frame_residuals(model, p, s, dt, c, n, args))(
         poses, args.prior, args.data.dt, args.data.contour, args.data.normal)
-    return jnp.concatenate([r.reshape(-1), args.w.shape * _PERCENT * theta[2:]])
+    return jnp.concatenate([r.reshape(-1), _shape_prior(theta, args)])
 
 
 @eqx.filter_jit
@@ -321,36 +348,28 @@ def calibrate_shape(masks_list: Sequence, cameras: Sequence[Camera], init_poses,
     G = jnp.asarray(_group_matrix(s.segments))
     w = ShapeWeights.of(s)
     free = free_dofs(not s.free_wrist)
-    theta = jnp.zeros(2 + G.shape[1], jnp.float32)
+    stages = _stage_masks(s, G.shape[1])
+    theta = jnp.zeros(len(stages[0]), jnp.float32)
     poses = jnp.asarray(P, jnp.float32)
-    costs, steps = [], []
-    k = 2 + G.shape[1]
-    width = 1.0 if s.fit_width else 0.0
-    # Stages, one compiled solve (the mask is traced): the poses alone on the template,
-    # then the scale and palm width with them, then every length group too; each later
-    # round first re-fits the poses (multi-start) on the current shape.
-    masks_ = [np.zeros(k), np.r_[1.0, width, np.zeros(k - 2)]] + [np.r_[1.0, width, np.ones(k - 2)]] * s.rounds
-    inside = None
-    for r, mk in enumerate(masks_):
-        if r > 2:
-            poses = _refit_poses(masks_list, cameras, poses, theta * jnp.asarray(mk, jnp.float32), G, template,
-                                 fit_settings)
-        poses, theta, c0, c1, n, inside = _joint_core(template, data, poses, poses, theta, G,
-                                                      jnp.asarray(mk, jnp.float32), w, free=free,
-                                                      steps=s.steps, rtol=s.rtol, atol=s.atol)
+    costs, steps, inside = [], [], None
+    for r, mk in enumerate(stages):
+        if r > 2 or (r == 0 and s.refit):
+            poses = _refit_poses(masks_list, cameras, poses, _params_from(theta * jnp.asarray(mk), G), template,
+                                 fit_settings, s.free_wrist)
+        poses, theta, c0, c1, n, inside = _joint_core(template, data, poses, poses, theta, G, jnp.asarray(mk), w,
+                                                      free=free, steps=s.steps, rtol=s.rtol, atol=s.atol)
         costs.append((float(c0), float(c1)))
         steps.append(int(n))
-    theta = theta * jnp.asarray(masks_[-1], jnp.float32)
+    theta = theta * jnp.asarray(stages[-1])
     if not np.all(np.isfinite(np.asarray(theta))) or not np.all(np.isfinite(np.asarray(poses))):
         raise FitError("calibrate_shape: the joint solve produced NaN (check the masks and the start poses)")
-    params = ShapeParams(theta[0], theta[1], G @ theta[2:])
     rec = {"frames": len(masks_list), "views": len(cameras), "segments": s.segments,
-           "rounds": s.rounds, "cost": [list(c) for c in costs],
+           "rounds": s.rounds, "knuckles": s.fit_knuckles, "thumb": s.fit_thumb, "cost": [list(c) for c in costs],
            "inside_rate": [round(float(x), 5) for x in np.asarray(inside)]}
     if notes:
         rec.update(notes)
     try:
-        profile = HandProfile.from_params(params, side=template.side, calibration=rec)
+        profile = HandProfile.from_params(_params_from(theta, G), side=template.side, calibration=rec)
     except Exception as e:  # an estimate outside the plausible range
         raise FitError(f"calibrate_shape: the estimated shape is not plausible ({e}); "
                        "check that the frames show an open hand and the start poses") from None
@@ -360,10 +379,26 @@ def calibrate_shape(masks_list: Sequence, cameras: Sequence[Camera], init_poses,
                        time_s=time.perf_counter() - t_start)
 
 
-def _refit_poses(masks_list, cameras, poses, theta, G, template, fit_settings):
-    """Multi-start pose fits (``fit_frame``) of every frame on the shape ``theta``."""
+def _stage_masks(s: ShapeSettings, n_groups: int) -> list[np.ndarray]:
+    """The parameters each joint solve frees (one compiled solve: the mask is traced): the
+    poses alone on the template, then the scale and palm width with them, then every
+    length group and the knuckle and thumb offsets too; each later round first re-fits the
+    poses (multi-start) on the current shape."""
+    width = 1.0 if s.fit_width else 0.0
+    offsets = np.r_[np.full(8, float(s.fit_knuckles)), np.full(6, float(s.fit_thumb))]
+    k = 2 + n_groups + _N_OFFSETS
+    full = np.r_[1.0, width, np.ones(n_groups), offsets].astype(np.float32)
+    return [np.zeros(k, np.float32), np.r_[1.0, width, np.zeros(k - 2)].astype(np.float32)] + [full] * s.rounds
+
+
+def _refit_poses(masks_list, cameras, poses, params: ShapeParams, template, fit_settings, free_wrist):
+    """Multi-start pose fits (``fit_frame``) of every frame on the shape ``params``, from
+    its current pose, on ``template``'s side (the wrist free when ``free_wrist``)."""
     fs = fit_settings or FitSettings()
-    model = reshape(template, ShapeParams(theta[0], theta[1], G @ theta[2:]))
+    fs = dataclasses.replace(fs, lm=dataclasses.replace(fs.lm, freeze_wrist=not free_wrist))
+    if hasattr(fs, "side"):
+        fs = dataclasses.replace(fs, side=template.side)
+    model = reshape(template, params)
     out = []
     for m, p in zip(masks_list, poses):
         res, _ = fit_frame(m, cameras, p, fs, model=model)
@@ -381,6 +416,10 @@ def describe(result: ShapeResult) -> list[str]:
            + ", ".join(f"{k} {v:.1f}" for k, v in d["digit"].items()) + " mm"]
     L = d["lengths"]
     out.append("bones (mm): " + ", ".join(f"{n} {L[n]:.1f}" for n in LENGTH_BONES))
+    out.append("knuckle offsets (x distal, y radial; mm): "
+               + ", ".join(f"{f} {k[0]:+.1f} {k[1]:+.1f}" for f, k in zip(FINGERS, p.knuckles()))
+               + "; thumb base " + " ".join(f"{x:+.1f}" for x in p.thumb_base()) + " mm, axes "
+               + ", ".join(f"{n} {x:+.1f}" for n, x in zip(THUMB_AXES, p.thumb_axes())) + " deg")
     out.append(f"{len(result.poses)} frame(s), inside rate " + ", ".join(f"{x:.3f}" for x in result.inside)
                + f"; cost {result.cost[0][0]:.0f} -> {result.cost[-1][1]:.0f}; {result.time_s:.1f} s")
     return out

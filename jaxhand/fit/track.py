@@ -20,7 +20,15 @@ that is still lost, also from the voxel model's principal axes
 Carving and the distance field of the next frames run in a background thread while the
 current frame is fitted (``prefetch``), so the stages overlap where cores are free.
 
-What it holds: :func:`track`, :class:`TrackFrame` and the lost-track test. The settings
+Calibration inside tracking (``TrackSettings.calibrate_frames`` = k > 0): the first k
+tracked frames whose fit is an open hand (no finger flexion above ``open_deg``, not lost)
+are collected; after the k-th, :func:`jaxhand.fit.shape.calibrate_shape` estimates the
+hand's shape from them (started at their tracked poses) and the rest of the sequence is
+tracked with that profile's model, from the calibration's pose of the last of them. The
+frame at which it ran carries the :class:`~jaxhand.fit.shape.ShapeResult` (``shape``), every
+later frame the names of the frames it was calibrated on (``calibrated_on``).
+
+What it holds: :func:`track`, :class:`TrackFrame`, the lost-track and open-hand tests. The settings
 (:class:`TrackSettings`) are in :mod:`jaxhand.fit.settings` (re-exported here); each
 frame's fit is :func:`jaxhand.fit.lm.fit_lm`.
 """
@@ -41,23 +49,29 @@ from .api import carve_and_field, elapsed_ms, hand_centre
 from .coverage import make_coverage
 from .init import init_from_voxels
 from .lm import fit_lm
-from .pose import FINGER_SLICE, WRIST_SLICE, check_pose
+from .pose import FINGER_SLICE, FLEX_DOFS, WRIST_SLICE, check_pose
 from .result import FitResult
-from .settings import FitSettings, TrackSettings, needs_coverage
+from .settings import FitSettings, ShapeSettings, TrackSettings, needs_coverage
+from .shape import ShapeResult, calibrate_shape
 
-__all__ = ["TrackSettings", "TrackFrame", "track"]
+__all__ = ["TrackSettings", "TrackFrame", "track", "is_open"]
 
 
 class TrackFrame(NamedTuple):
     """One tracked frame: ``name``, the ``result`` (:class:`FitResult`, ``time_ms`` per
     stage), ``reinitialised`` (the full solve ran: first frame or lost track) and
     ``reason`` (why the warm fit was judged lost: ``"first"``, ``"nan"``, ``"inside"``,
-    ``"cost"``, ``"jump"``; empty when tracked)."""
+    ``"cost"``, ``"jump"``; empty when tracked); with calibration inside tracking,
+    ``calibrated_on`` (the names of the frames whose calibrated shape this frame was fitted
+    with; empty: the starting model) and ``shape`` (the
+    :class:`~jaxhand.fit.shape.ShapeResult`, on the frame after whose fit it ran)."""
 
     name: str
     result: FitResult
     reinitialised: bool
     reason: str
+    calibrated_on: tuple = ()
+    shape: ShapeResult | None = None
 
 
 class _Prepared(NamedTuple):
@@ -102,13 +116,16 @@ def _prepared_frames(frames, cameras, settings, ahead: int, center=None):
 
 def track(frames: Iterable, cameras, init_pose, settings: FitSettings = FitSettings(),
           tsettings: TrackSettings = TrackSettings(), *, model: HandModel | None = None,
-          on_frame: Callable[[TrackFrame], None] | None = None) -> list[TrackFrame]:
+          on_frame: Callable[[TrackFrame], None] | None = None,
+          shape_settings: ShapeSettings | None = None) -> list[TrackFrame]:
     """Fit ``frames`` in order: an iterable of ``(name, masks)`` or ``(name, masks,
     silhouettes_ms)``, masks (N, H, W) per frame. The first frame (and every lost one) is
     fitted with the full multi-start LM of ``settings.lm`` from ``init_pose`` (31,) (later:
     flat fingers at the last wrist pose); the others warm-start from the previous pose
     (see the module). Always the ``lm`` method. Returns one :class:`TrackFrame` per frame;
-    ``on_frame`` is called with each as soon as it is fitted."""
+    ``on_frame`` is called with each as soon as it is fitted. ``shape_settings``: the
+    calibration's settings when ``tsettings.calibrate_frames`` > 0 (its wrist is free as
+    the tracker's)."""
     model = model or default_hand()
     pose0 = np.asarray(check_pose(init_pose, "init_pose"), np.float32)
     ts = tsettings
@@ -117,6 +134,7 @@ def track(frames: Iterable, cameras, init_pose, settings: FitSettings = FitSetti
     lm_warm = dataclasses.replace(lm_full, starts=starts, refine=(), start_steps=ts.hyp_steps, max_steps=ts.steps,
                                   w_prior=ts.smooth)
     need_cov = needs_coverage("lm", settings.lm)
+    cal = _Calibration(ts, settings, cameras, model.side, shape_settings)
     out: list[TrackFrame] = []
     prev, costs = None, []
     # Every frame's crop is centred on the start pose's hand (a sequence's hand moves a
@@ -135,14 +153,52 @@ def track(frames: Iterable, cameras, init_pose, settings: FitSettings = FitSetti
             costs.append(float(res.trace_cost[-1]))
         jax.block_until_ready(res.pose)
         times = dict(p.times, fit=elapsed_ms(t0))
+        prev = np.asarray(res.pose, np.float32)
+        names = cal.names
+        shape = cal.offer(p, res, ts) if not names else None
+        if shape is not None:
+            times["calibrate"] = shape.time_s * 1e3
+            model, prev, costs = shape.model, np.asarray(shape.poses[-1], np.float32), []
         times["total"] = sum(times.values())
         res = dataclasses.replace(res, time_ms=times)
-        prev = np.asarray(res.pose, np.float32)
-        frame = TrackFrame(p.name, res, bool(reason), reason)
+        frame = TrackFrame(p.name, res, bool(reason), reason, names, shape)
         out.append(frame)
         if on_frame is not None:
             on_frame(frame)
     return out
+
+
+class _Calibration:
+    """The open-hand frames collected for calibration inside tracking, and its outcome:
+    ``names`` is empty until the calibration ran, then the frames it used."""
+
+    def __init__(self, ts: TrackSettings, settings: FitSettings, cameras, side: str, shape_settings):
+        self.k, self.settings, self.cameras, self.side = ts.calibrate_frames, settings, cameras, side
+        self.shape_settings = dataclasses.replace(shape_settings or ShapeSettings(), free_wrist=ts.free_wrist)
+        self.masks, self.poses, self.frames, self.names = [], [], [], ()
+
+    def offer(self, p: _Prepared, res: FitResult, ts: TrackSettings) -> ShapeResult | None:
+        """Collect frame ``p`` (fitted as ``res``) when it is an open hand; after the k-th,
+        calibrate and return the result (else ``None``)."""
+        if self.k == 0 or not is_open(res, ts):
+            return None
+        self.masks.append(p.masks)
+        self.poses.append(np.asarray(res.pose, np.float64))
+        self.frames.append(p.name)
+        if len(self.frames) < self.k:
+            return None
+        self.names = tuple(self.frames)
+        return calibrate_shape(self.masks, self.cameras, np.stack(self.poses), settings=self.shape_settings,
+                               side=self.side, fit_settings=self.settings, center=self.settings.center,
+                               notes={"frame_names": list(self.names), "source": "tracking"})
+
+
+def is_open(res: FitResult, ts: TrackSettings) -> bool:
+    """Whether a fit is an open hand usable for calibration: fitted (no NaN), not below
+    the lost inside rate, and no finger flexion (MP, PIP, DIP) above ``ts.open_deg``."""
+    if not res.ok or float(res.inside_rate) < ts.lost_inside:
+        return False
+    return bool(np.degrees(np.asarray(res.pose)[list(FLEX_DOFS)]).max() <= ts.open_deg)
 
 
 def _lost(res: FitResult, prev, costs, ts: TrackSettings) -> str:
