@@ -3,6 +3,8 @@
 The public API is re-exported here by name; see the README for a tour.
 """
 
+from .compile_cache import configure as _configure_compile_cache
+_configure_compile_cache()  # JAX's persistent cache, set before anything compiles (README)
 from .errors import (CameraError, CaptureError, CarveError, ConfigError, FitError,
                      JaxhandError, SilhouetteError)
 from .camera import Camera, project, rig, paper_rig, ring_rig, make_camera, look_at
