@@ -1,9 +1,12 @@
-"""Per-user hand shape: profiles (files, errors, the template deformation) and shape
-calibration on simulated hands of other proportions (0.85x, 1.15x, a longer middle
-finger), then pose fits on those hands with the calibrated model against the default one."""
+"""Per-user hand shape: profiles (files, errors, the template deformation with its knuckle
+and thumb-base parameters) and shape calibration on simulated hands of other proportions
+(0.85x, 1.15x, a longer middle finger) and on a foreign procedural hand, then pose fits on
+those hands with the calibrated model against the default one."""
 
 import dataclasses
 import json
+import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -14,9 +17,12 @@ from jaxhand import ConfigError, FitError
 from jaxhand.fit import FitSettings, fit_frame, pose_errors
 from jaxhand.fit.shape import ShapeSettings, calibrate_shape, describe
 from jaxhand.hand import HandShape, build_hand, default_hand, fingertips, skin
-from jaxhand.hand.profile import (LENGTH_BONES, HandProfile, ShapeParams, hand_dims, load_profile,
-                                  profile_from_model, reshape, save_profile, template_lengths)
+from jaxhand.hand.profile import (LENGTH_BONES, PROFILE_FORMAT, HandProfile, ShapeParams, hand_dims,
+                                  load_profile, profile_from_model, reshape, save_profile, template_lengths)
 from jaxhand.sim import base_pose, named_pose, render_silhouettes
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
+import procedural_hands as PH  # noqa: E402
 
 # The pose fits share test_fit's compile: level 8, default settings.
 LEVEL = 8
@@ -62,22 +68,70 @@ def test_profile_of_a_built_hand_matches_it():
 
 
 def test_reshape_is_differentiable(hand):
-    """d skin / d shape through the deformation: autodiff against central differences."""
-    p0 = jnp.asarray(named_pose("paper-mp30"))
-    c = jnp.asarray(np.random.default_rng(0).normal(size=(hand.n_verts, 3)), jnp.float32)
+    """d skin / d shape through the deformation: autodiff against central differences, for
+    the factors, a knuckle offset, the thumb base's offset and each of the thumb's axes."""
+    p0 = jnp.asarray(named_pose("pinch"))
+    # a weight with a mean: the offsets translate their vertices
+    c = jnp.asarray(np.random.default_rng(0).normal(size=(hand.n_verts, 3)) + 1.0, jnp.float32)
 
     def tip_x(q):
-        prm = ShapeParams(q[0], q[1], jnp.zeros(19).at[LENGTH_BONES.index("index_prox")].set(q[2]))
+        prm = ShapeParams(q[0], q[1], jnp.zeros(19).at[LENGTH_BONES.index("index_prox")].set(q[2]),
+                          knuckle=jnp.zeros((4, 2)).at[2].set(q[3:5]), thumb_base=q[5:8], thumb_axes=q[8:11])
         return jnp.sum(skin(reshape(hand, prm), p0) * c)
 
-    q = jnp.array([0.05, -0.03, 0.1])
+    q = jnp.array([0.05, -0.03, 0.1, 2.0, -1.5, 1.0, 0.5, -2.0, 0.05, -0.04, 0.08])
     g = np.asarray(jax.jit(jax.grad(tip_x))(q))
     f = jax.jit(tip_x)
-    for k in range(3):
-        e = jnp.zeros(3).at[k].set(1e-2)
-        fd = (float(f(q + e)) - float(f(q - e))) / 2e-2
+    step = np.r_[1e-2, 1e-2, 1e-2, np.full(5, 0.2), np.full(3, 1e-2)]
+    for k in range(len(q)):
+        e = jnp.zeros(len(q)).at[k].set(step[k])
+        fd = (float(f(q + e)) - float(f(q - e))) / (2 * step[k])
         assert abs(fd - g[k]) <= 1e-2 * abs(g[k]) + 1.0, (k, fd, g[k])
     assert np.abs(g).min() > 10.0  # each parameter moves the surface
+
+
+def test_reshape_moves_a_knuckle_by_its_offset(hand):
+    """A knuckle offset carries its MP joint, the finger beyond it and that finger's
+    surface by the offset; the metacarpal's base, the other fingers and the wrist stay."""
+    k = ShapeParams.zeros()
+    m = reshape(hand, ShapeParams(k.log_scale, k.log_width, k.log_length,
+                                  knuckle=jnp.zeros((4, 2)).at[2].set(jnp.array([3.0, -4.0]))))
+    d = np.asarray(m.bone_origin - hand.bone_origin)
+    bi = {n: i for i, n in enumerate(hand.bone_names)}
+    for b in ("ring_prox", "ring_mid", "ring_dist"):
+        np.testing.assert_allclose(d[bi[b]], [3.0, -4.0, 0.0], atol=1e-4)
+    for b in ("ring_meta", "middle_prox", "little_prox", "thumb_cm", "palm"):
+        np.testing.assert_allclose(d[bi[b]], 0.0, atol=1e-4)
+    dv = np.asarray(m.verts - hand.verts)
+    w = np.asarray(hand.weights)
+    own = w[:, [bi["ring_prox"], bi["ring_mid"], bi["ring_dist"]]].sum(1) > 0.999
+    np.testing.assert_allclose(dv[own], np.broadcast_to([3.0, -4.0, 0.0], dv[own].shape), atol=1e-3)
+    assert np.abs(dv[hand.part == 0][np.asarray(hand.verts)[hand.part == 0, 0] < 20.0]).max() < 1e-4
+    # the fingertip moves with it (pose 0: world = hand frame)
+    z = jnp.zeros(31)
+    np.testing.assert_allclose(np.asarray(fingertips(m, z) - fingertips(hand, z)),
+                               np.array([[0, 0, 0]] * 3 + [[3.0, -4.0, 0.0], [0, 0, 0]]), atol=1e-4)
+
+
+def test_thumb_axes_turn_the_thumb_as_a_built_hand(hand):
+    """The thumb's base axes: offsets of spread, tilt and roll give the joints and axes of
+    a hand built with those angles (the thumb's CM DOFs turn about the new axes); the
+    thumb base's offset carries the thumb chain."""
+    k = ShapeParams.zeros()
+    m = reshape(hand, ShapeParams(k.log_scale, k.log_width, k.log_length,
+                                  thumb_axes=jnp.radians(jnp.array([5.0, -4.0, 8.0]))))
+    s = HandShape()
+    built = build_hand(dataclasses.replace(s, thumb_spread_deg=s.thumb_spread_deg + 5.0,
+                                           thumb_dip_deg=s.thumb_dip_deg - 4.0, thumb_roll_deg=s.thumb_roll_deg + 8.0))
+    np.testing.assert_allclose(np.asarray(m.bone_origin), np.asarray(built.bone_origin), atol=1e-4)
+    np.testing.assert_allclose(np.asarray(m.bone_frame), np.asarray(built.bone_frame), atol=1e-5)
+    pose = named_pose("pinch")
+    np.testing.assert_allclose(np.asarray(fingertips(m, pose)), np.asarray(fingertips(built, pose)), atol=1e-3)
+    m2 = reshape(hand, ShapeParams(k.log_scale, k.log_width, k.log_length, thumb_base=jnp.array([1.0, -2.0, 3.0])))
+    d = np.asarray(m2.bone_origin - hand.bone_origin)
+    thumb = [i for i, n in enumerate(hand.bone_names) if n.startswith("thumb")]
+    np.testing.assert_allclose(d[thumb], np.broadcast_to([1.0, -2.0, 3.0], (len(thumb), 3)), atol=1e-4)
+    assert np.abs(np.delete(d, thumb, axis=0)).max() < 1e-4
 
 
 def test_profile_file_round_trip(tmp_path):
@@ -97,6 +151,44 @@ def test_profile_file_round_trip(tmp_path):
     assert L[LENGTH_BONES.index("ring_prox")] == pytest.approx(1.1 * 42.0, rel=1e-6)
 
 
+def test_profile_file_round_trip_of_the_knuckles_and_thumb(tmp_path):
+    """Format 2: the knuckle offsets, the thumb base's and the thumb's axes go through the
+    file under readable keys and give the same model."""
+    p = HandProfile(scale=1.05, palm_width=0.97, knuckles_mm=((1.5, 2.0), (0.0, -1.0), (-2.5, -3.0), (4.0, -6.5)),
+                    thumb_base_mm=(2.0, -1.0, 3.5), thumb_axes_deg=(6.0, -3.0, 10.0))
+    path = save_profile(tmp_path / "hand.json", p)
+    doc = json.loads(path.read_text())
+    assert doc["format"] == PROFILE_FORMAT == "jaxhand-hand-profile/2"
+    assert doc["knuckles_mm"]["little"] == [4.0, -6.5] and doc["thumb_base_mm"] == [2.0, -1.0, 3.5]
+    assert doc["thumb_axes_deg"] == {"spread": 6.0, "tilt": -3.0, "roll": 10.0}
+    q = load_profile(path)
+    np.testing.assert_allclose(q.knuckles(), p.knuckles())
+    np.testing.assert_allclose(q.thumb_base(), p.thumb_base())
+    np.testing.assert_allclose(q.thumb_axes(), p.thumb_axes())
+    np.testing.assert_allclose(np.asarray(q.model().verts), np.asarray(p.model().verts), atol=1e-3)
+    np.testing.assert_allclose(doc["summary_mm"]["knuckles"]["little"], p.knuckle_positions()[3], atol=1e-3)
+    # from the parameters and back
+    r = HandProfile.from_params(p.params())
+    np.testing.assert_allclose(r.knuckles(), p.knuckles(), atol=1e-5)
+    np.testing.assert_allclose(r.thumb_axes(), p.thumb_axes(), atol=1e-4)
+
+
+def test_version1_profile_still_loads(tmp_path):
+    """A version-1 file (lengths only) loads with zero offsets and gives the model it gave;
+    the version-2 keys are not part of format 1."""
+    true = HANDS["long_middle"]()
+    doc = {"format": "jaxhand-hand-profile/1", "side": "right", "scale": 1.0, "palm_width": 1.02,
+           "lengths_mm": {n: float(x) for n, x in zip(LENGTH_BONES, template_lengths(true))},
+           "summary_mm": {"hand_length": 200.0}, "calibration": {"frames": 1}}
+    (tmp_path / "v1.json").write_text(json.dumps(doc))
+    p = load_profile(tmp_path / "v1.json")
+    assert not np.any(p.knuckles()) and not np.any(p.thumb_base()) and not np.any(p.thumb_axes())
+    np.testing.assert_allclose(template_lengths(p.model()), template_lengths(true), rtol=1e-5)
+    (tmp_path / "v1b.json").write_text(json.dumps({**doc, "knuckles_mm": {"ring": [1.0, 0.0]}}))
+    with pytest.raises(ConfigError, match="unknown key.*format 'jaxhand-hand-profile/1'"):
+        load_profile(tmp_path / "v1b.json")
+
+
 @pytest.mark.parametrize("doc, match", [
     (None, "not found"),
     ("{not json", "invalid JSON"),
@@ -107,6 +199,14 @@ def test_profile_file_round_trip(tmp_path):
     ({"lengths_mm": {"index_prox": 400.0}}, "not plausible"),
     ({"side": "both"}, "side"),
     ({"format": "other/2"}, "format"),
+    ({"knuckles_mm": {"thumb": [1.0, 0.0]}}, "unknown name"),
+    ({"knuckles_mm": {"ring": [1.0]}}, r"\[dx, dy\]"),
+    ({"knuckles_mm": {"ring": [45.0, 0.0]}}, "not plausible"),
+    ({"knuckles_mm": {"ring": [0.0, 16.0]}}, "apart"),
+    ({"thumb_base_mm": [1.0, 2.0]}, r"\[dx, dy, dz\]"),
+    ({"thumb_axes_deg": {"yaw": 3.0}}, "unknown name"),
+    ({"thumb_axes_deg": {"roll": float("inf")}}, "finite"),
+    ({"thumb_axes_deg": {"roll": 80.0}}, "not plausible"),
 ])
 def test_bad_profiles(tmp_path, doc, match):
     path = tmp_path / "p.json"
@@ -144,12 +244,15 @@ def test_calibrate_shape_bad_input(cams4):
 
 @pytest.fixture(scope="module")
 def calibrated(cams4):
-    """Each simulated hand calibrated from one frame of the open hand (wrist free)."""
+    """Each simulated hand calibrated from one frame of the open hand (wrist free), from
+    the given start without the multi-start pose refit (the scene's base is this hand's;
+    the refit is tested on the foreign hand below)."""
     out = {}
     for name, make in HANDS.items():
         true = make()
         masks = render_silhouettes(true, named_pose("flat"), cams4)
-        out[name] = (true, calibrate_shape([masks], cams4, base_pose()))
+        out[name] = (true, calibrate_shape([masks], cams4, base_pose(), settings=ShapeSettings(refit=False),
+                                           fit_settings=FitSettings(level=LEVEL)))
     return out
 
 
@@ -175,6 +278,25 @@ def test_calibration_sees_the_long_middle_finger(calibrated):
     ratio = lambda d: d["digit"]["middle"] / (0.5 * (d["digit"]["index"] + d["digit"]["ring"]))  # noqa: E731
     assert ratio(hand_dims(true)) > 1.08 * ratio(hand_dims(default_hand()))  # the test can fail
     assert ratio(res.dims) == pytest.approx(ratio(hand_dims(true)), rel=0.02)
+
+
+def test_calibration_of_a_foreign_hand(cams4):
+    """A procedural hand (benchmarks/procedural_hands.py: its own proportions, knuckle
+    positions, surface and kinematics; a left hand) calibrated from one open-hand frame,
+    wrist free: every digit length (fingers MP to tip, thumb CM to tip) within 5 %, the
+    fingertips of the calibration frame within a few mm of the hand's own. This hand is one
+    of those whose open frame shows its lengths: across the population an open hand hides
+    where the MP joints lie along the fingers (docs/hand_shape.md has the figures)."""
+    h = PH.ProceduralHand(PH.sample_shape(1, "left"))
+    pose = base_pose()
+    res = calibrate_shape([h.masks(pose, cams4)], cams4, pose, side="left", fit_settings=FitSettings(level=LEVEL))
+    truth = h.true_lengths()
+    rel = {d: round(100 * (res.dims["digit"][d] / truth[d] - 1), 2) for d in truth}
+    assert all(abs(v) <= 5.0 for v in rel.values()), rel
+    tips = np.linalg.norm(np.asarray(fingertips(res.model, res.poses[0])) - h.fingertips(pose), axis=1)
+    assert tips.mean() < 3.0 and tips.max() < 5.0, tips
+    assert res.profile.side == "left" and res.model.side == "left"
+    assert res.profile.knuckles_mm is not None and float(res.inside[0]) > 0.9
 
 
 _POSES = ("paper-mp30", "pinch")

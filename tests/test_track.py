@@ -1,5 +1,6 @@
 """Tracking over a sequence: warm-started accuracy against cold fitting, lost-track
-re-initialisation on an injected frame, and the ``--track`` CLI.
+re-initialisation on an injected frame, the ``--track`` CLI, and the shape calibration
+inside tracking (``calibrate_frames``, ``--track --calibrate-shape``).
 
 The motion closes the hand from flat to a fist in 10 frames (PIP up to ~12 deg a frame),
 the motion on which a single-start warm fit drifts (its error grew past 15 deg); the wrist
@@ -14,7 +15,8 @@ import pytest
 from jaxhand import io as jio
 from jaxhand.errors import FitError
 from jaxhand.fit import FitSettings, fit_frame, pose_errors
-from jaxhand.fit.track import TrackSettings, track
+from jaxhand.fit.track import TrackSettings, is_open, track
+from jaxhand.hand import default_hand, hand_dims, load_profile
 from jaxhand.sim import make_truth, named_pose, render_silhouettes, sequence_poses
 
 LEVEL = 8  # as tests/test_fit.py: one compile of each solve for the whole suite
@@ -104,3 +106,51 @@ def test_cli_track_writes_per_frame_json(seq, hand, cams4, tmp_path, capsys):
         assert doc["errors"]["mean_deg"] < 5.0
         assert set(doc["time_ms"]) >= {"carve", "field", "fit", "total"}
         assert doc["quality"]["flag"] == "good" and doc["side"] == "right"
+
+
+@pytest.fixture(scope="module")
+def big_seq(cams4):
+    """A 1.15x hand closing from flat: the first frames are open hands."""
+    big = default_hand(scale=1.15)
+    P = sequence_poses(5, keys=("flat", "paper-mp45"), n_random=0, wrist_mm=0.0)
+    start = P[0].copy()
+    start[6:] = 0.0
+    return big, P, [render_silhouettes(big, p, cams4) for p in P], start
+
+
+def test_tracking_calibrates_on_the_first_open_frames(big_seq, cams4):
+    """``calibrate_frames``: after the first open frame the hand's shape is calibrated and
+    the rest is tracked with it; the frames say which frames it was calibrated on."""
+    big, P, masks, start = big_seq
+    ts = TrackSettings(free_wrist=False, calibrate_frames=1)
+    out = track([(f"{k:02d}", m) for k, m in enumerate(masks)], cams4, start, FitSettings(level=LEVEL), ts)
+    assert out[0].shape is not None and out[0].calibrated_on == ()
+    assert all(f.shape is None and f.calibrated_on == ("00",) for f in out[1:])
+    assert out[0].shape.profile.calibration["frame_names"] == ["00"]
+    assert "calibrate" in out[0].result.time_ms
+    dims, true = out[0].shape.dims, hand_dims(big)
+    assert dims["hand_length"] == pytest.approx(true["hand_length"], rel=0.025)
+    err = _mean_err(np.stack([f.result.pose for f in out[1:]]), P[1:])
+    assert err.mean() < 4.0, err
+    assert not is_open(out[-1].result, ts)  # paper-mp45: the index is bent past open_deg
+    with pytest.raises(FitError, match="calibrate_frames"):
+        TrackSettings(calibrate_frames=-1)
+
+
+def test_cli_track_calibrate_shape_writes_the_profile(big_seq, cams4, tmp_path, capsys):
+    from jaxhand.fit.__main__ import main
+
+    big, P, masks, start = big_seq
+    names = [f"{k:06d}" for k in range(3)]
+    jio.write_capture(tmp_path / "seq", cams4, {n: masks[k] for k, n in enumerate(names)})
+    init = tmp_path / "init.json"
+    init.write_text(json.dumps({"pose": jio.pose_to_dict(start.astype(np.float64))}))
+    rc = main(["--capture", str(tmp_path / "seq"), "--track", "--calibrate-shape", "--level", str(LEVEL),
+               "--init", str(init), "--out", str(tmp_path / "out")])
+    printed = capsys.readouterr().out
+    assert rc == 0 and "calibrated on frame(s) 000000" in printed
+    prof = load_profile(tmp_path / "out" / "hand_profile.json")
+    assert hand_dims(prof.model())["hand_length"] == pytest.approx(hand_dims(big)["hand_length"], rel=0.025)
+    for k, n in enumerate(names):
+        doc = json.loads((tmp_path / "out" / f"{n}.json").read_text())
+        assert doc["calibrated_on"] == ([] if k == 0 else ["000000"])

@@ -353,9 +353,11 @@ def calibrate_shape(masks_list: Sequence, cameras: Sequence[Camera], init_poses,
     poses = jnp.asarray(P, jnp.float32)
     costs, steps, inside = [], [], None
     for r, mk in enumerate(stages):
-        if r > 2 or (r == 0 and s.refit):
-            poses = _refit_poses(masks_list, cameras, poses, _params_from(theta * jnp.asarray(mk), G), template,
-                                 fit_settings, s.free_wrist)
+        if r > 2 or (r == 2 and s.refit):
+            # On the scaled shape, the multi-start pose fit from the given start (the first
+            # joint solve) or from the last solve's pose (later rounds).
+            poses = _refit_poses(masks_list, cameras, jnp.asarray(P, jnp.float32) if r == 2 else poses,
+                                 _params_from(theta * jnp.asarray(mk), G), template, fit_settings, s.free_wrist)
         poses, theta, c0, c1, n, inside = _joint_core(template, data, poses, poses, theta, G, jnp.asarray(mk), w,
                                                       free=free, steps=s.steps, rtol=s.rtol, atol=s.atol)
         costs.append((float(c0), float(c1)))
