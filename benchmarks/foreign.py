@@ -3,6 +3,7 @@
     python benchmarks/foreign.py                    # procedural hands, and the robot hands when set up
     python benchmarks/foreign.py --quick            # two procedural hands, masks, 4 views
     python benchmarks/foreign.py --out runs/foreign # where captures, results and the table go
+    python benchmarks/foreign.py --variants procedural0-right inspire_right   # colour / 3 views of two hands only
 
 Hands: the procedural population of ``procedural_hands.py`` (own proportions, surface and
 kinematics; rendered by jaxhand's rasteriser from their own meshes) and, after
@@ -51,11 +52,16 @@ PROCEDURAL = ("procedural0-right", "procedural1-left", "procedural2-right", "pro
 QUICK = ("procedural0-right", "procedural1-left")
 
 
-def cases(quick: bool, robots: bool) -> list:
-    hands = list(QUICK if quick else PROCEDURAL) + ([] if quick or not robots else list(RH.HANDS))
+def cases(quick: bool, robots: bool, hands=None, variants=None) -> list:
+    """The benchmark's cases: every hand as masks with 4 views, then (unless ``quick``) as
+    colour images and with 3 views; ``variants`` (hand names) limits the colour and 3-view
+    cases to those hands."""
+    if hands is None:
+        hands = list(QUICK if quick else PROCEDURAL) + ([] if quick or not robots else list(RH.HANDS))
     out = [FC.Case(h, "masks", "4view") for h in hands]
     if not quick:
-        out += [FC.Case(h, "color", "4view") for h in hands] + [FC.Case(h, "masks", "3view") for h in hands]
+        more = [h for h in hands if variants is None or h in variants]
+        out += [FC.Case(h, "color", "4view") for h in more] + [FC.Case(h, "masks", "3view") for h in more]
     return out
 
 
@@ -164,6 +170,10 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="two procedural hands, masks, 4 views")
     ap.add_argument("--level", type=int, default=7)
     ap.add_argument("--no-robots", action="store_true", help="leave out the MuJoCo robot hands")
+    ap.add_argument("--hands", nargs="+", default=None, metavar="HAND",
+                    help="only these hands (procedural<seed>-<side> or a robot hand name)")
+    ap.add_argument("--variants", nargs="+", default=None, metavar="HAND",
+                    help="the colour and 3-view cases only for these hands (default: every hand)")
     a = ap.parse_args(argv)
     root = Path(a.out)
     why = RH.available()
@@ -171,7 +181,7 @@ def main(argv=None) -> int:
     if not a.no_robots and why:
         print(f"robot hands left out: {why}")
     results = []
-    for case in cases(a.quick, robots):
+    for case in cases(a.quick, robots, a.hands, a.variants):
         r = run_case(case, root, a.level)
         results.append(r)
         c = r["calibrated"]

@@ -15,7 +15,7 @@ and measures
 A view is *disagreeing* when its ``explained`` is below ``min_explained`` or its ``carved``
 exceeds ``max_carved`` and it is the clear worst; :func:`view_consistency` names it. The
 figures are measured on the simulated, foreign and deliberately broken captures of
-``tests/test_reliability.py`` (docs/fitting.md, "View consistency").
+``tests/test_reliability.py`` (docs/carving.md, "Do the views agree?").
 
 What it holds: :class:`ViewReport`, :class:`Consistency`, :func:`view_consistency`. What it
 does not: the fitted model's agreement with each view (:mod:`jaxhand.fit.quality`).
