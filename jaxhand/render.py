@@ -25,8 +25,8 @@ from .errors import JaxhandError
 from .hand import HandModel, skin
 from .hand.forearm import forearm_mesh, posed_forearm
 
-__all__ = ["project_mesh", "rasterize", "scene_mesh", "posed_vertices", "render_silhouettes", "render_color",
-           "render_mesh_silhouettes", "render_mesh_color", "BLUE_RGB", "SKIN_RGB"]
+__all__ = ["project_mesh", "rasterize", "scene_mesh", "forearm_stub", "posed_vertices", "render_silhouettes",
+           "render_color", "render_mesh_silhouettes", "render_mesh_color", "BLUE_RGB", "SKIN_RGB"]
 
 
 @jax.jit
@@ -126,14 +126,19 @@ def scene_mesh(model: HandModel, pose, *, forearm: bool | float = False):
     verts = posed_vertices(model, pose)
     faces = np.asarray(model.faces)
     if forearm:
-        length = 260.0 if forearm is True else float(forearm)
-        fv, ff = forearm_mesh(model.shape.scale, length)
-        if model.side == "left":
-            ff = ff[:, ::-1]  # the mirror turns the winding (as the left hand model's own faces)
-        fw = np.asarray(posed_forearm(model, jnp.asarray(pose, jnp.float32), fv), np.float64)
+        fw, ff = forearm_stub(model, pose, 260.0 if forearm is True else float(forearm))
         faces = np.concatenate([faces, ff + len(verts)])
         verts = np.concatenate([verts, fw])
     return verts, faces
+
+
+def forearm_stub(model: HandModel, pose, length: float = 260.0):
+    """``(verts (P, 3) world mm, faces)`` of the forearm stub of :mod:`jaxhand.hand.forearm`
+    (``length`` mm) carried by the wrist of ``pose``, wound outward for the model's side."""
+    fv, ff = forearm_mesh(model.shape.scale, length)
+    if model.side == "left":
+        ff = ff[:, ::-1]  # the mirror turns the winding (as the left hand model's own faces)
+    return np.asarray(posed_forearm(model, jnp.asarray(pose, jnp.float32), fv), np.float64), ff
 
 
 def _one_size(cameras, what: str) -> tuple[int, int]:

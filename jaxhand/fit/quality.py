@@ -21,9 +21,10 @@ jaxhand's mesh, and deliberately flipped or mirrored ones. Rendering runs at eve
 ``step``-th pixel centre (default 2: 320 x 240 of a 640 x 480 view; model and mask are
 sampled at the same centres).
 
-What it holds: :class:`QualityThresholds`, :class:`ViewAgreement`, :class:`Quality`,
-:func:`view_agreement` and :func:`assess`. What it does not: the fitting itself, or the
-checks of the input masks (:mod:`jaxhand.silhouette`).
+What it holds: :class:`ViewAgreement`, :class:`Quality`, :func:`view_agreement` and
+:func:`assess`. What it does not: the thresholds (:class:`QualityThresholds`, in
+:mod:`jaxhand.fit.settings`), the fitting itself, or the checks of the input masks
+(:mod:`jaxhand.silhouette`).
 """
 
 from __future__ import annotations
@@ -36,11 +37,8 @@ import numpy as np
 
 from ..camera import Camera, project_numpy
 from ..errors import FitError
-from ..geometry import rotvecs_to_matrices_np
 from ..hand import HandModel
-from ..hand.forearm import forearm_mesh
-from ..render import posed_vertices, rasterize
-from .pose import WRIST_R, WRIST_T
+from ..render import forearm_stub, posed_vertices, rasterize
 from .settings import QualityThresholds
 
 __all__ = ["ViewAgreement", "Quality", "QUALITY_FLAGS", "view_agreement", "assess"]
@@ -106,10 +104,7 @@ def view_agreement(model: HandModel, pose, masks, cameras: Sequence[Camera], *, 
     pose = np.asarray(pose, np.float64)
     hand = _silhouettes(posed_vertices(model, pose), model.faces, cameras, step)
     if forearm:
-        fv, ff = forearm_mesh(model.shape.scale)
-        ff = ff[:, ::-1] if model.side == "left" else ff  # the mirror turns the winding
-        A = rotvecs_to_matrices_np(pose[WRIST_R]) @ np.diag(np.asarray(model.mirror, np.float64))
-        stub = _silhouettes(fv @ A.T + pose[WRIST_T], ff, cameras, step) & ~hand
+        stub = _silhouettes(*forearm_stub(model, pose), cameras, step) & ~hand
         kernel = np.ones((3, 3), np.uint8)
         stub = np.stack([cv2.dilate(s.astype(np.uint8), kernel) > 0 for s in stub]) & ~hand
     else:
