@@ -35,7 +35,7 @@ from ..hand.profile import load_profile, save_profile
 from ..sim import base_pose, default_scene, named_pose, render_silhouettes
 from ..truth import pose_from_dict, pose_to_dict
 from ..viz import save_overlay
-from .api import fit_frame, hands_for
+from .api import check_drop_views, fit_frame, hands_for
 from .init import locate
 from .quality import assess
 from .pose import FINGER_DOFS
@@ -180,9 +180,7 @@ def _run(args) -> int:
         model, cams, frames, load, known_base, source, fs = _capture_source(args, model, fs)
     else:
         model, cams, frames, load, known_base, source = _scene_source(args, cfg)
-    unknown = [v for v in args.drop_view if v not in [c.name for c in cams]]
-    if unknown:
-        raise JaxhandError(f"--drop-view {unknown[0]}: no such camera; the cameras are {[c.name for c in cams]}")
+    check_drop_views(args.drop_view, [c.name for c in cams])
     fs = dataclasses.replace(fs, paper=dataclasses.replace(fs.paper, freeze_wrist=known_base),
                              lm=dataclasses.replace(fs.lm, freeze_wrist=known_base))
     if not args.quiet:

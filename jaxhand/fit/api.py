@@ -2,8 +2,9 @@
 
 What it holds: :func:`fit_frame` (what the CLI and the shape calibration's pose refits
 call for one frame: with a start pose, or finding the hand base and side itself, and
-always with the quality report), :func:`hands_for` (the model(s) of a side setting), :func:`carve_and_field` (the carve and field stages, timed; the
-tracker calls it per frame) and :func:`hand_centre` (where a field's crop is centred).
+always with the quality report), :func:`hands_for` (the model(s) of a side setting),
+:func:`check_drop_views` (the views to leave out are cameras), :func:`carve_and_field` (the
+carve and field stages, timed; the tracker calls it per frame) and :func:`hand_centre` (where a field's crop is centred).
 Compiled functions are cached by shape and settings, so fitting many frames of one rig
 compiles once. The settings (:class:`FitSettings`, ``METHODS``) are in
 :mod:`jaxhand.fit.settings` and re-exported here; batches of frames are in
@@ -35,7 +36,8 @@ from .quality import assess
 from .result import FitResult
 from .settings import METHODS, FitSettings, needs_coverage
 
-__all__ = ["FitSettings", "fit_frame", "hands_for", "carve_and_field", "hand_centre", "METHODS", "elapsed_ms"]
+__all__ = ["FitSettings", "fit_frame", "hands_for", "check_drop_views", "carve_and_field", "hand_centre", "METHODS",
+           "elapsed_ms"]
 
 
 @jax.jit
@@ -149,15 +151,21 @@ def _with_notes(q, views):
                                disagreeing=tuple(q.disagreeing) + tuple(views))
 
 
+def check_drop_views(drop_views, names) -> None:
+    """A :class:`FitError` for the first view to leave out (``FitSettings.drop_views``,
+    ``--drop-view``) that is not one of the camera ``names``."""
+    unknown = [v for v in drop_views if v not in names]
+    if unknown:
+        raise FitError(f"no camera {unknown[0]!r} to leave out; the cameras are {list(names)}",
+                       cli_hint=f"--drop-view {unknown[0]}: give one of those")
+
+
 def _checked_views(masks, cameras, settings: FitSettings, times):
     """The views' agreement (when ``settings.check_views``) and the views the fit keeps:
     ``(masks, cameras, consistency or None, dropped names)``."""
     t0 = time.perf_counter()
     names = [c.name for c in cameras]
-    unknown = [v for v in settings.drop_views if v not in names]
-    if unknown:
-        raise FitError(f"drop_views: no camera {unknown[0]!r}; the cameras are {names}",
-                       cli_hint=f"--drop-view: the cameras are {names}")
+    check_drop_views(settings.drop_views, names)
     cons = None
     if settings.check_views and len(cameras) >= 3:
         cons = view_consistency(masks, cameras, level=min(settings.level, 6), center=settings.center,
