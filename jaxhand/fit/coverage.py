@@ -80,13 +80,13 @@ def mm_per_px(cameras, center) -> jnp.ndarray:
     return jnp.asarray(out, jnp.float32)
 
 
-def outside_distance_image(mask) -> np.ndarray:
+def outside_distance_image(mask, slack: float = 0.5) -> np.ndarray:
     """(H, W) float32: per pixel centre the distance (px) to the nearest hand pixel centre
-    less half a pixel, 0 on the hand: a point on the outline between a hand and a
-    background pixel reads 0."""
+    less ``slack`` (default half a pixel: a point on the outline between a hand and a
+    background pixel reads 0), 0 on the hand."""
     m = np.asarray(mask) > 0
     d = cv2.distanceTransform((~m).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-    return np.maximum(d - 0.5, 0.0).astype(np.float32)
+    return np.maximum(d - slack, 0.0).astype(np.float32)
 
 
 def make_coverage(masks, cameras, center=(0.0, 0.0, 0.0)) -> Coverage:
@@ -136,10 +136,6 @@ def project_rows(cov: Coverage, view, pts):
 
 def project_views(cov: Coverage, v):
     """Pixels (N, C, 2) of points ``v`` (C, 3) in every view."""
-    return _project_views(cov, v)
-
-
-def _project_views(cov: Coverage, v):
     return jax.vmap(lambda K, d, R, t: project(Camera(K, d, R, t), v)[0])(cov.K, cov.dist, cov.R, cov.t)
 
 
@@ -180,7 +176,7 @@ def assign_contours(cov: Coverage, cand):
     holds the nearest candidate (the first of those within ¼ px² of the nearest). XLA's
     CPU argmin (a variadic reduction) is ~5x slower; the layout (N, C, K) reduces over
     the middle axis, vectorised along the samples."""
-    return assign_projected(cov, _project_views(cov, cand))
+    return assign_projected(cov, project_views(cov, cand))
 
 
 def assign_projected(cov: Coverage, uv):

@@ -57,7 +57,7 @@ from ..errors import FitError
 from ..hand import FINGERS, N_DOF, HandModel, default_hand, skin
 from ..hand.profile import LENGTH_BONES, N_LENGTH, THUMB_AXES, HandProfile, ShapeParams, hand_dims, reshape
 from .api import fit_frame
-from .coverage import contour_samples, mm_per_px, stack_cameras
+from .coverage import contour_samples, mm_per_px, outside_distance_image, stack_cameras
 from .pose import check_pose, free_dofs
 from .objective import coupling_term, limit_term, prior_term
 from .settings import SEGMENT_MODES, FitSettings, ShapeSettings
@@ -135,15 +135,6 @@ class _Frames(eqx.Module):
     mm_per_px: jnp.ndarray  # (N,)
 
 
-def _outside_dt(mask) -> np.ndarray:
-    """Per pixel the distance (px) from its centre to the nearest hand pixel centre, less
-    ``_SIL_SLACK``, 0 inside: a surface point on the outline (between a hand and a
-    background pixel, or at a corner of the outline that covers no pixel centre) reads 0."""
-    m = (np.asarray(mask) > 0)
-    d = cv2.distanceTransform((~m).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-    return np.maximum(d - _SIL_SLACK, 0.0).astype(np.float32)
-
-
 def _contour_normals(mask, pts) -> np.ndarray:
     """Outward unit normals (P, 2) of a mask's outline at ``pts`` (P, 2) px: the
     gradient of its smoothed signed distance."""
@@ -167,7 +158,7 @@ def _frames_data(masks_list, cameras, n_contour, center) -> _Frames:
         for n, (m, cam) in enumerate(zip(masks, cameras)):
             if not np.any(m):
                 raise FitError(f"calibrate_shape: frame {f}, camera {getattr(cam, 'name', n)!r}: the mask is empty")
-        dts.append(np.stack([_outside_dt(m) for m in masks]))
+        dts.append(np.stack([outside_distance_image(m, _SIL_SLACK) for m in masks]))
         pts = np.stack([contour_samples(m, n_contour) for m in masks])
         nrm = np.stack([_contour_normals(m, c) for m, c in zip(masks, pts)])
         # Contour pixels are hand pixels: the outline runs half a pixel further out.
