@@ -48,12 +48,12 @@ def test_torque_equals_minus_gradient(hand, field7):
     v = skin(hand, p)
     f = attraction_forces(F, v, "gradient")
     T = np.asarray(literal_torque(hand, p, f), np.float64)
-    g = np.asarray(jax.grad(lambda q: outside_penalty(hand, F, q))(p), np.float64)
+    g = np.asarray(jax.jit(jax.grad(lambda q: outside_penalty(hand, F, q)))(p), np.float64)
     assert np.abs(T).max() > 1.0  # the test means something: forces are not all zero
     np.testing.assert_allclose(T[6:], -g[6:], rtol=2e-3, atol=2e-3 * np.abs(g[6:]).max())
     np.testing.assert_allclose(T[0:3], -g[0:3], rtol=2e-3, atol=1e-2)
     # wrist rotation: the net torque is minus the gradient w.r.t. a world-frame increment
-    gw = np.asarray(jax.grad(lambda w: outside_penalty(hand, F, rotate_wrist(p, w)))(jnp.zeros(3)))
+    gw = np.asarray(jax.jit(jax.grad(lambda w: outside_penalty(hand, F, rotate_wrist(p, w))))(jnp.zeros(3)))
     np.testing.assert_allclose(T[3:6], -gw, rtol=2e-3, atol=2e-3 * np.abs(gw).max())
     # finite differences on a few finger DOFs (float32: central differences, 1e-3 rad)
     for name in ("index_mp_flex", "thumb_cm_abd", "little_pip_flex"):
@@ -241,7 +241,8 @@ def test_explicit_jacobian_equals_autodiff(hand, field7, scene, cams4):
                                               (free_dofs(False), False, 256, 0), (free_dofs(False), True, 0, 128)):
         x = p[jnp.asarray(free)]
         kw = dict(free=free, objective="full", forearm=forearm, out_rows=out_rows, sil_rows=sil_rows)
-        J_ad = np.asarray(jax.jacfwd(lambda y: residuals(y, args, **kw))(x))
+        # jitted: one compile instead of op-by-op dispatch of the whole forward-mode pass
+        J_ad = np.asarray(jax.jit(jax.jacfwd(lambda y: residuals(y, args, **kw)))(x))
         r, J = residuals_and_jacobian(x, args, **kw)
         np.testing.assert_allclose(np.asarray(r), np.asarray(residuals(x, args, **kw)), atol=1e-3)
         assert np.abs(J_ad).max() > 10.0 and np.count_nonzero(J_ad) > 1000

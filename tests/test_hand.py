@@ -124,9 +124,9 @@ def test_skin_jacobian_finite_and_matches_fd(hand, where):
         elif where == "upper":
             p[6:] = hi[6:]
         sel = np.arange(0, h64.n_verts, 37)
-        f = lambda q: skin(h64, jnp.asarray(q))[sel]
-        J = np.asarray(jax.jacfwd(f)(jnp.asarray(p)))
-        Jr = np.asarray(jax.jacrev(f)(jnp.asarray(p)))
+        f = jax.jit(lambda q: skin(h64, jnp.asarray(q))[sel])  # jitted: the 62 finite-difference calls
+        J = np.asarray(jax.jit(jax.jacfwd(f))(jnp.asarray(p)))
+        Jr = np.asarray(jax.jit(jax.jacrev(f))(jnp.asarray(p)))
         assert np.all(np.isfinite(J))
         np.testing.assert_allclose(J, Jr, atol=1e-8)
         Jfd = _fd_jac(lambda q: f(q), p, eps=1e-5)

@@ -66,14 +66,18 @@ def _rows(table):
     return {r["row_id"]: r for r in table.to_pylist()}
 
 
-def _same(a: dict, b: dict, *, skip=TIME_COLS, atol=0.0):
+def _same(a: dict, b: dict, *, skip=TIME_COLS, atol=0.0, rtol: dict | None = None):
+    """Row ``a`` equals row ``b`` column by column: exactly, or within ``atol`` (degrees, mm,
+    rates); ``rtol`` maps a column to a relative tolerance used instead."""
+    rtol = rtol or {}
     for k in a:
         if k in skip:
             continue
         x, y = a[k], b[k]
         if isinstance(x, (list, float)) and x is not None and y is not None:
-            np.testing.assert_allclose(np.asarray(x, np.float64), np.asarray(y, np.float64), atol=atol, rtol=0,
-                                       err_msg=f"{a['row_id']} {k}", equal_nan=True)
+            r = rtol.get(k, 0.0)
+            np.testing.assert_allclose(np.asarray(x, np.float64), np.asarray(y, np.float64), atol=0.0 if r else atol,
+                                       rtol=r, err_msg=f"{a['row_id']} {k}", equal_nan=True)
         else:
             assert x == y, (a["row_id"], k, x, y)
 
@@ -334,9 +338,15 @@ def test_two_device_sharded_equals_single_device(background, dist_reference):
     _, table = _background_table(background)
     got = _rows(table)
     assert set(got) == set(dist_reference)
+    # The cost is a float32 sum over ~2000 vertices of order 1e5, where one ulp is ~0.01:
+    # a batch of 2 over 2 devices may add in another order than a batch of 1 (XLA does not
+    # promise the same reduction order across programs), so it is held to ~8 ulps (rtol
+    # 1e-6) rather than to an absolute 1e-4 below its float32 resolution;
+    # tests/test_fit_batch.py holds the same comparison to rtol 1e-3.
     for rid, g in got.items():
         assert g["n_devices"] == 2 and g["batch_size"] == 2  # n_devices: read off the result's sharding
-        _same(g, dist_reference[rid], skip=TIME_COLS | {"batch_size", "n_devices", "process"}, atol=1e-4)
+        _same(g, dist_reference[rid], skip=TIME_COLS | {"batch_size", "n_devices", "process"}, atol=1e-4,
+              rtol={"trace_cost": 1e-6})
 
 
 def test_two_processes_write_parts_and_merge(background, dist_reference):
