@@ -41,6 +41,7 @@ import numpy as np
 
 from .carve import BLACK, GRAY, VoxelModel, CHILD_BITS as _CHILD_BITS, unpack_codes as _unpack
 from .errors import CarveError
+from .tracing import is_traced
 
 __all__ = ["Field", "build_field", "field_distance", "field_inside", "field_direction", "field_sample",
            "field_value_and_grad", "default_crop"]
@@ -224,10 +225,6 @@ def _field_any(vm, center=None, **kw):
 _field_jit = jax.jit(_field_any, static_argnames=("F", "C", "Wo", "Wi", "max_dist", "max_inside"))
 
 
-def _is_traced(x) -> bool:
-    return isinstance(x, jax.core.Tracer)
-
-
 def build_field(vm: VoxelModel, *, level: int | None = None, crop: int | None = None,
                 max_dist: float = 64.0, max_inside: float = 12.0, cell_mm: float | None = None,
                 center=None) -> Field:
@@ -269,9 +266,9 @@ def build_field(vm: VoxelModel, *, level: int | None = None, crop: int | None = 
               max_dist=float(max_dist), max_inside=float(max_inside))
     if center is not None:
         center = jnp.asarray(center, jnp.float32)
-        if center.shape != (3,) or not (_is_traced(center) or bool(jnp.all(jnp.isfinite(center)))):
+        if center.shape != (3,) or not (is_traced(center) or bool(jnp.all(jnp.isfinite(center)))):
             raise CarveError(f"build_field: center must be a finite (3,) point in mm, got {center}")
-    if _is_traced(vm.origin):
+    if is_traced(vm.origin):
         return _field_any(vm, center, **kw)
     field = _field_jit(vm, center, **kw)
     if center is None and np.any(np.asarray(field.truncated)):

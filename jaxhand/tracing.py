@@ -1,7 +1,8 @@
 """How often JAX traced a function: the check behind "no recompilation per call for the
 same shapes".
 
-What it holds: :func:`trace_count`, read from JAX's public monitoring events (one
+What it holds: :func:`is_traced` (whether a value is a tracer: the code runs inside
+``jit`` / ``vmap`` / ``grad``, not eagerly) and :func:`trace_count`, read from JAX's public monitoring events (one
 ``/jax/core/compile/jaxpr_trace_duration`` event per trace, tagged with the traced
 function's name), so no jitted function has to count its own traces with a side effect.
 The listener is registered on the first call; traces before it are not counted, which is
@@ -13,13 +14,19 @@ from __future__ import annotations
 import collections
 import threading
 
+import jax
 from jax import monitoring
 
-__all__ = ["trace_count"]
+__all__ = ["is_traced", "trace_count"]
 
 _EVENT = "/jax/core/compile/jaxpr_trace_duration"
 _lock = threading.Lock()
 _counts: collections.Counter | None = None
+
+
+def is_traced(x) -> bool:
+    """Whether ``x`` is a JAX tracer (an abstract value inside a transformation)."""
+    return isinstance(x, jax.core.Tracer)
 
 
 def _listen(event: str, duration: float, **kw):

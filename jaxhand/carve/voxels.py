@@ -18,6 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..errors import CarveError
+from ..tracing import is_traced
 from .mesh import occupancy_mesh
 
 __all__ = ["WHITE", "GRAY", "BLACK", "UNUSED", "MAX_LEVEL", "COORD_BITS", "CHILD_BITS", "pack_codes",
@@ -123,9 +124,9 @@ class VoxelModel(eqx.Module):
         """``(..., level + 1, 3)`` int32: BLACK, GRAY, WHITE octants per level (row 0: the
         root, GRAY). Counted from the colours (NumPy when concrete, JAX under a trace); a
         level's counts are exact even when the next level overflowed."""
-        if not isinstance(self.origin, jax.core.Tracer) and not self.batch_shape:
+        if not is_traced(self.origin) and not self.batch_shape:
             return count_colours(self.colours).astype(np.int32)
-        xp = jnp if isinstance(self.origin, jax.core.Tracer) else np
+        xp = jnp if is_traced(self.origin) else np
         rows = [xp.broadcast_to(xp.asarray([0, 1, 0], xp.int32), (*self.batch_shape, 3))]
         for col in self.colours:
             c = xp.asarray(col)
