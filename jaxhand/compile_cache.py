@@ -25,7 +25,9 @@ threshold and ~1-3 s shorter than a 0.05 s one, whose writes also vary from run 
 (a program compiled in 0.04 s once and 0.06 s the next is written by the second run). A
 threshold the user set (``JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS``,
 ``JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES``) is kept. Only the XLA backend compile is
-cached: tracing and lowering to MLIR still run in every process.
+cached here: tracing and lowering to MLIR would still run in every process, which
+:mod:`jaxhand.program_cache` saves for the fitters by keeping their exported programs in
+the ``programs`` subfolder.
 
 A limit that is not the cache's: XLA's CPU backend maps every compiled kernel's code
 into memory separately (a program like ``skin`` takes ~500 of Linux's memory mappings), so
@@ -47,11 +49,18 @@ from pathlib import Path
 import jax
 from jax.experimental.compilation_cache import compilation_cache
 
-__all__ = ["configure", "cache_dir", "default_dir", "MIN_COMPILE_TIME_S", "MIN_ENTRY_SIZE_BYTES"]
+__all__ = ["configure", "cache_dir", "default_dir", "switched_off", "MIN_COMPILE_TIME_S", "MIN_ENTRY_SIZE_BYTES"]
 
 MIN_COMPILE_TIME_S = 0.0
 MIN_ENTRY_SIZE_BYTES = 0
 _OFF = {"0", "off", "false", "no", "none"}
+
+
+def switched_off(variable: str) -> bool:
+    """Whether the environment ``variable`` says off (``0``, ``off``, ``false``, ``no``,
+    ``none``; unset: on): ``JAXHAND_CACHE`` here, ``JAXHAND_PROGRAMS`` for
+    :mod:`jaxhand.program_cache`."""
+    return os.environ.get(variable, "on").strip().lower() in _OFF
 
 
 def default_dir() -> Path:
@@ -85,7 +94,7 @@ def configure(directory: str | os.PathLike | None = None, *, enabled: bool | Non
     if not explicit and _user_configured_jax():
         return cache_dir()
     if enabled is None:
-        enabled = os.environ.get("JAXHAND_CACHE", "on").strip().lower() not in _OFF
+        enabled = not switched_off("JAXHAND_CACHE")
     if not enabled:
         _apply(None)
         return None
