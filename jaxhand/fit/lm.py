@@ -2,25 +2,24 @@
 :mod:`jaxhand.fit.objective`) as nonlinear least squares, solved by ``optimistix``
 Levenberg-Marquardt through the same :func:`skin`.
 
-The solve (:func:`solve`) runs optimistix's LM one ``step`` at a time inside a jitted
-``lax.scan`` with a static step cap, so the per-iteration trace (cost, inside rate, pose)
-comes out with the solution and a batch of frames shares one compiled loop. With several
-start hypotheses (``LMSettings.starts``) every digit is curled by each fraction
-(:func:`curl_start`), all are solved in one batch, each digit keeps the hypothesis that
+The solve (:func:`solve`) runs optimistix's LM one ``step`` at a time inside a
+``lax.while_loop`` with a static trace length and a traced step cap, so the per-iteration
+trace (cost, inside rate, pose) comes out with the solution, a batch of frames shares one
+compiled loop, and one compiled solve (:func:`solve_jit`) serves every round of a fit.
+With several start hypotheses (``LMSettings.starts``) every digit is curled by each
+fraction (:func:`curl_start`), each is solved, each digit keeps the hypothesis that
 explains its own data best (:func:`digit_costs`), and the combination is polished; an
 optional second round (``refine``) repeats this around the result.
 
-What it holds: :func:`solve`, :func:`curl_start`, :func:`digit_costs`,
-:func:`hypotheses_round`, the jitted :func:`lm_core` and :func:`fit_lm`. The residuals and
-their Jacobian are in :mod:`jaxhand.fit.objective`, the coverage data in
+What it holds: :func:`solve` (and :func:`solve_jit`, :func:`solve_length`),
+:func:`curl_start`, :func:`digit_costs`, :func:`hypotheses_round`, :func:`lm_core` and
+:func:`fit_lm`. The residuals and their Jacobian are in :mod:`jaxhand.fit.objective`, the coverage data in
 :mod:`jaxhand.fit.coverage`, the settings in :mod:`jaxhand.fit.settings`. (``Coverage``,
 ``make_coverage``, ``contour_samples``, ``N_CONTOUR``, ``residuals`` and
 ``residuals_and_jacobian`` stay importable from here, as before the split.)
 """
 
 from __future__ import annotations
-
-import functools
 
 import equinox as eqx
 import jax
@@ -30,6 +29,8 @@ import optimistix as optx
 
 from ..errors import FitError
 from ..field import Field
+from ..program_cache import cached_jit
+from ..tracing import is_traced
 from ..hand import DIGITS, HandModel, skin
 from .coverage import (FOREARM_PART, N_CONTOUR, Coverage, assign_contours, candidate_parts,  # noqa: F401
                        contour_samples, coverage_candidates, coverage_residuals, empty_coverage, make_coverage)
@@ -39,7 +40,7 @@ from .objective import explicit_residuals, residual_args, residuals, residuals_a
 from .result import FitResult, fit_status
 from .settings import LMSettings, needs_coverage
 
-__all__ = ["solve", "curl_start", "digit_costs", "hypotheses_round", "lm_core", "fit_lm",
+__all__ = ["solve", "solve_jit", "solve_length", "curl_start", "digit_costs", "hypotheses_round", "lm_core", "fit_lm",
            # kept from before the split (their home is jaxhand.fit.coverage / .residuals)
            "residuals", "Coverage", "make_coverage", "contour_samples", "N_CONTOUR"]
 
@@ -49,10 +50,12 @@ _N_PARTS = FOREARM_PART + 1
 _DIGIT_PARTS = slice(1, 1 + len(DIGITS))
 
 
-def solve(model, field, pose0, prior, cover, settings: LMSettings, max_steps: int):
-    """LM from ``pose0`` (31,) for at most ``max_steps`` (static) steps, the prior pulling
-    toward ``prior`` (31,). Returns ``(pose, trace_pose (max_steps + 1, 31), trace_cost
-    (max_steps + 1,), iterations, done)``. Traceable (no jit of its own)."""
+def solve(model, field, pose0, prior, cover, settings: LMSettings, max_steps: int, cap=None):
+    """LM from ``pose0`` (31,) for at most ``max_steps`` (static: the trace's length) steps,
+    or fewer: ``cap`` (a number, traced: one compiled solve serves every round of a fit),
+    the prior pulling toward ``prior`` (31,). Returns ``(pose, trace_pose (max_steps + 1,
+    31), trace_cost (max_steps + 1,), iterations, done)``; the rows after the last step
+    repeat its state. Traceable (no jit of its own; :func:`solve_jit` is the jitted one)."""
     free = free_dofs(settings.freeze_wrist)
     res = explicit_residuals(free, settings.objective, settings.forearm, settings.out_rows, settings.sil_rows)
 
@@ -68,10 +71,16 @@ def solve(model, field, pose0, prior, cover, settings: LMSettings, max_steps: in
     f_struct = jax.eval_shape(lambda: fn(x0, args)[0])
     state0 = solver.init(fn, x0, args, {}, f_struct, None, tags)
     # The solver state holds closures (linear operators) next to arrays: carry the arrays
-    # through the scan and close over the rest, which no step changes.
+    # through the loop and close over the rest, which no step changes.
     dyn0, static = eqx.partition(state0, eqx.is_array)
+    cap = max_steps if cap is None else jnp.minimum(cap, max_steps)
 
-    def advance(x, dyn, cost):
+    def running(carry):
+        _, _, _, done, k, _, _ = carry
+        return (k <= cap) & ~done
+
+    def body(carry):
+        x, dyn, _, _, k, tx, tc = carry
         state = eqx.combine(dyn, static)
         x2, state2, _ = solver.step(fn, x, args, {}, state, tags)
         term, _ = solver.terminate(fn, x2, args, {}, state2, tags)
@@ -79,23 +88,25 @@ def solve(model, field, pose0, prior, cover, settings: LMSettings, max_steps: in
         cost2 = 0.5 * jnp.sum(state2.f_info.residual ** 2)
         bad = ~(jnp.all(jnp.isfinite(x2)) & jnp.isfinite(cost2))
         dyn2, _ = eqx.partition(state2, eqx.is_array)
-        return x2, dyn2, cost2, term | bad
-
-    def body(carry, _):
-        x, dyn, cost, done, it = carry
-        # Once done, the step is skipped (a real branch for one frame; under ``vmap`` both
-        # sides run and the select keeps the finished lane's state).
-        x2, dyn2, cost2, stop = jax.lax.cond(done, lambda: (x, dyn, cost, jnp.array(True)),
-                                             lambda: advance(x, dyn, cost))
-        it_next = it + jnp.where(done, 0, 1)
-        return (x2, dyn2, cost2, done | stop, it_next), (x2, cost2)
+        return x2, dyn2, cost2, term | bad, k + 1, tx.at[k].set(x2), tc.at[k].set(cost2)
 
     # Step 1 evaluates the start (optimistix accepts its first step at ``y0``), so row k of
-    # the trace is the state after k updates (accepted or rejected), row 0 the start.
-    carry0 = (x0, dyn0, jnp.array(jnp.inf, jnp.float32), jnp.array(False), jnp.array(-1))
-    (x, _, _, done, it), (tx, tc) = jax.lax.scan(body, carry0, None, length=max_steps + 1)
+    # the trace is the state after k updates (accepted or rejected), row 0 the start. The
+    # loop ends at the cap or when the solver stops (under ``vmap``: when every lane has).
+    n = max_steps + 1
+    carry0 = (x0, dyn0, jnp.array(jnp.inf, jnp.float32), jnp.array(False), jnp.array(0),
+              jnp.zeros((n,) + x0.shape, x0.dtype), jnp.zeros((n,), jnp.float32))
+    x, _, cost, done, k, tx, tc = jax.lax.while_loop(running, body, carry0)
+    after = jnp.arange(n) >= k
+    tx = jnp.where(after[:, None], x, tx)
+    tc = jnp.where(after, cost, tc)
     tp = jax.vmap(lambda xi: args.base.at[jnp.asarray(free)].set(xi))(tx)
-    return tp[-1], tp, tc, jnp.clip(it, 0, max_steps), done
+    return tp[-1], tp, tc, jnp.clip(k - 1, 0, max_steps), done
+
+
+#: :func:`solve` jitted: ``settings`` and ``max_steps`` static, ``cap`` traced, so the
+#: hypothesis, polish and refine solves of a fit (called one by one) share one program.
+solve_jit = cached_jit(solve, static_argnames=("settings", "max_steps"))
 
 
 def digit_costs(model, field, hp, cover, settings: LMSettings):
@@ -141,14 +152,37 @@ def curl_start(model, pose0, c):
     return out
 
 
-def hypotheses_round(model, field, center, prior, cover, settings, curls, hsteps, polish_steps):
-    """Every digit curled by each entry of ``curls`` from ``center`` (see
-    :func:`curl_start`), solved in one batch for ``hsteps``; per digit the hypothesis that
-    explains that digit's data best; the combination polished for ``polish_steps``.
-    Returns the pose and the traces (the best hypothesis's rows, then the polish's)."""
-    starts = jnp.stack([curl_start(model, center, c) for c in curls])
-    hp, htp, htc, hit, _ = jax.vmap(
-        lambda s0: solve(model, field, s0, prior, cover, settings, hsteps))(starts)
+def solve_length(settings: LMSettings) -> int:
+    """The step cap of the one compiled solve that serves every round of an ``lm`` fit
+    (each round passes its own cap)."""
+    return max(settings.max_steps, settings.start_steps, settings.refine_steps, settings.refine_polish)
+
+
+@cached_jit(static_argnames=("curls",))
+def _curl_starts(model, center, curls):
+    return tuple(curl_start(model, center, c) for c in curls)
+
+
+def _solve_starts(model, field, starts, prior, cover, settings, length, cap):
+    """Every start of the tuple ``starts`` solved for at most ``cap`` steps. Traced (inside
+    ``lm_core``'s callers' ``jit`` / ``vmap``): one batched solve, stacked outputs; called
+    eagerly: one call of :func:`solve_jit` each, a list of outputs (on the CPU the starts one
+    by one are faster than a batch, where a finished start keeps computing until the last
+    one ends, and they share the polish's compiled program)."""
+    if is_traced(starts[0]):
+        return jax.vmap(lambda s0: solve_jit(model, field, s0, prior, cover, settings, length, cap))(
+            jnp.stack(starts))
+    return [solve_jit(model, field, s0, prior, cover, settings, length, cap) for s0 in starts]
+
+
+@cached_jit(static_argnames=("settings", "rows"))
+def _pick(model, field, outs, cover, settings, rows):
+    """From the solved hypotheses (stacked, or a list of one output each): per digit the
+    hypothesis that explains that digit's data best, combined into one pose; the rows of
+    the trace of the hypothesis with the lowest total cost, and its iterations."""
+    if isinstance(outs, list):
+        outs = jax.tree.map(lambda *a: jnp.stack(a), *outs)
+    hp, htp, htc, hit, _ = outs
     costs = digit_costs(model, field, hp, cover, settings)  # (K, 5)
     best_total = jnp.argmin(htc[:, -1])
     combined = hp[best_total]
@@ -156,36 +190,60 @@ def hypotheses_round(model, field, center, prior, cover, settings, curls, hsteps
     for k, dofs in enumerate(DIGIT_DOFS):
         idx = jnp.asarray(dofs)
         combined = combined.at[idx].set(hp[pick[k]][idx])
-    pose, tp2, tc2, it2, done = solve(model, field, combined, prior, cover, settings, polish_steps)
-    return (pose, jnp.concatenate([htp[best_total], tp2]), jnp.concatenate([htc[best_total], tc2]),
-            hit[best_total] + it2, done)
+    return combined, htp[best_total, :rows], htc[best_total, :rows], hit[best_total]
 
 
-@functools.partial(jax.jit, static_argnames=("settings",))
+def hypotheses_round(model, field, center, prior, cover, settings, curls, hsteps, polish_steps):
+    """Every digit curled by each entry of ``curls`` from ``center`` (see
+    :func:`curl_start`), each solved for ``hsteps``; per digit the hypothesis that
+    explains that digit's data best; the combination polished for ``polish_steps``.
+    Returns ``(pose, segments, iterations, done)``, ``segments`` the trace's pieces
+    ``[(trace_pose, trace_cost, rows), ...]`` (the best hypothesis's rows, then the
+    polish's). Every solve is :func:`solve_jit` with the cap :func:`solve_length`."""
+    length = solve_length(settings)
+    starts = _curl_starts(model, center, tuple(curls))
+    outs = _solve_starts(model, field, starts, prior, cover, settings, length, hsteps)
+    combined, tp1, tc1, it1 = _pick(model, field, outs, cover, settings, hsteps + 1)
+    pose, tp2, tc2, it2, done = solve_jit(model, field, combined, prior, cover, settings, length, polish_steps)
+    return pose, [(tp1, tc1, hsteps + 1), (tp2, tc2, polish_steps + 1)], [it1, it2], done
+
+
+@cached_jit(static_argnames=("rows",))
+def _finish(model, field, pose, segments, its, rows):
+    """The kept trace (the segments' first ``rows`` rows each, concatenated), its inside
+    rate, the iterations' sum and whether the fit is finite."""
+    tp = jnp.concatenate([t[:r] for (t, _), r in zip(segments, rows)])
+    tc = jnp.concatenate([c[:r] for (_, c), r in zip(segments, rows)])
+    tr = jax.vmap(lambda p: inside_rate(model, field, p))(tp)
+    ok = jnp.all(jnp.isfinite(pose)) & jnp.all(jnp.isfinite(tc))
+    return tp, tc, tr, sum(its), ok
+
+
 def lm_core(model, field, pose0, cover, settings: LMSettings):
-    """The jitted ``lm`` fit from ``pose0`` (31,): ``(pose, trace_pose (T, 31), trace_cost
-    (T,), trace_inside (T,), iterations, done, ok)`` (what :func:`fit_lm` wraps and
-    :func:`jaxhand.fit.fit_batch` vmaps)."""
+    """The ``lm`` fit from ``pose0`` (31,): ``(pose, trace_pose (T, 31), trace_cost (T,),
+    trace_inside (T,), iterations, done, ok)`` (what :func:`fit_lm` wraps and
+    :func:`jaxhand.fit.fit_batch` vmaps). Called eagerly it runs a few compiled programs,
+    one solve among them for every round; traced, it traces into the caller's program."""
     curls = tuple(settings.starts) if settings.objective == "full" else (0.0,)
+    length = solve_length(settings)
     if len(curls) == 1:
-        start = curl_start(model, pose0, curls[0])
-        pose, tp, tc, it, done = solve(model, field, start, pose0, cover, settings, settings.max_steps)
+        start, = _curl_starts(model, pose0, curls)
+        pose, tp, tc, it, done = solve_jit(model, field, start, pose0, cover, settings, length, settings.max_steps)
+        segments, its = [(tp, tc, settings.max_steps + 1)], [it]
     else:
-        # Hypotheses: every digit curled by each fraction, solved in one batch; then per
-        # digit the hypothesis that explains that digit's data best, and a polish.
-        pose, tp, tc, it, done = hypotheses_round(model, field, pose0, pose0, cover, settings, curls,
-                                                  settings.start_steps, settings.max_steps)
+        # Hypotheses: every digit curled by each fraction; then per digit the hypothesis
+        # that explains that digit's data best, and a polish.
+        pose, segments, its, done = hypotheses_round(model, field, pose0, pose0, cover, settings, curls,
+                                                     settings.start_steps, settings.max_steps)
     if settings.objective == "full" and settings.refine:
         # A second round around the result: digits that settled in a wrong valley (bent at
         # the wrong joint, curled too far) get nearby alternatives.
-        pose, tp2, tc2, it2, done = hypotheses_round(
+        pose, seg2, its2, done = hypotheses_round(
             model, field, pose, pose0, cover, settings, ((0.0, 0.0),) + tuple(settings.refine),
             settings.refine_steps, settings.refine_polish)
-        tp, tc = jnp.concatenate([tp, tp2]), jnp.concatenate([tc, tc2])
-        it = it + it2
-    # The inside rate of the kept trace only.
-    tr = jax.vmap(lambda p: inside_rate(model, field, p))(tp)
-    ok = jnp.all(jnp.isfinite(pose)) & jnp.all(jnp.isfinite(tc))
+        segments, its = segments + seg2, its + its2
+    tp, tc, tr, it, ok = _finish(model, field, pose, [(t, c) for t, c, _ in segments], its,
+                                 tuple(r for _, _, r in segments))
     return pose, tp, tc, tr, it, done, ok
 
 

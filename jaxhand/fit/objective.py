@@ -251,20 +251,29 @@ def residuals_and_jacobian(x, args: ResidualArgs, *, free, objective, forearm=Fa
     return jnp.concatenate(r), jnp.concatenate(J, 0)
 
 
+# One traced program for every call with the same shapes and settings: an LM solve calls
+# the residuals three times (the output's shape, the linearisation of the start, each
+# step's) and a fit runs several solves; as a nested jit, JAX traces its body once and
+# reuses the jaxpr (under vmap too), where inlined Python would be traced at each call.
+_residuals_and_jacobian_jit = jax.jit(residuals_and_jacobian,
+                                      static_argnames=("free", "objective", "forearm", "out_rows", "sil_rows"))
+
+
 def explicit_residuals(free, objective, forearm, out_rows=0, sil_rows=0):
     """``residuals(x, args)`` as a ``custom_jvp`` whose tangent is the explicit Jacobian
     times the tangent (what LM's linearisation then stores)."""
-    kw = dict(free=free, objective=objective, forearm=forearm, out_rows=out_rows, sil_rows=sil_rows)
+    kw = dict(free=tuple(free), objective=objective, forearm=bool(forearm), out_rows=int(out_rows),
+              sil_rows=int(sil_rows))
 
     @jax.custom_jvp
     def f(x, args):
-        return residuals_and_jacobian(x, args, **kw)[0]
+        return _residuals_and_jacobian_jit(x, args, **kw)[0]
 
     @f.defjvp
     def f_jvp(primals, tangents):
         x, args = primals
         dx, _ = tangents
-        r, J = residuals_and_jacobian(x, args, **kw)
+        r, J = _residuals_and_jacobian_jit(x, args, **kw)
         return r, J @ dx
 
     return f
