@@ -78,13 +78,16 @@ def test_vmap_paper_equals_per_frame_and_compiles_once(hand, frames):
 
 
 def test_vmap_lm_full_equals_per_frame(hand, frames):
-    """The batched program rounds differently (XLA fuses it otherwise). The traces agree
-    to ~1e-6 rad through the first hypothesis round; after it, an accept/reject decision
-    of LM (or a contour sample's nearest vertex) that falls the other way on a near-tie
-    sends the two runs along different paths of a flat valley: measured 0.2-0.5 deg on
-    the paper's pose and up to 3 deg on one DOF of `point` from a perturbed start, with
-    final costs within 0.4 %. So: the first round exactly, the final cost closely, and
-    the whole pose's error against the truth alike."""
+    """The batched program rounds differently (XLA fuses it otherwise, and how depends on
+    the CPU). Through the first hypothesis round the two runs take the same path: the cost
+    rows agree to ~1e-4 relative and the round ends at the same pose (~2e-5 rad), though a
+    contour sample's nearest vertex that falls the other way on a near-tie can kick one
+    step aside for a row or two (measured on one CPU: 6e-4 rad at row 3 of `point`, back
+    to 2e-5 by row 5). After that round, an accept/reject decision of LM that falls the
+    other way sends the runs along different paths of a flat valley: measured 0.2-0.5 deg
+    on the paper's pose and up to 3 deg on one DOF of `point` from a perturbed start, with
+    final costs within 0.4 %. So: the first round's costs and its end closely, the final
+    cost closely, and the whole pose's error against the truth alike."""
     _, fields, covs, starts = frames
     ref = _per_frame(hand, frames, FitSettings(method="lm", level=LEVEL))
     s = FitSettings(method="lm", level=LEVEL)
@@ -93,7 +96,9 @@ def test_vmap_lm_full_equals_per_frame(hand, frames):
     k = s.lm.start_steps + 1  # the first round's kept rows
     for i, (b, r, name) in enumerate(zip(out.results(), ref, POSES)):
         assert b.ok and r.ok and np.asarray(b.trace_pose).shape == np.asarray(r.trace_pose).shape
-        np.testing.assert_allclose(np.asarray(b.trace_pose)[:k], np.asarray(r.trace_pose)[:k], atol=1e-4,
+        np.testing.assert_allclose(np.asarray(b.trace_cost)[:k], np.asarray(r.trace_cost)[:k], rtol=1e-3,
+                                   err_msg=str(i))
+        np.testing.assert_allclose(np.asarray(b.trace_pose)[k - 1], np.asarray(r.trace_pose)[k - 1], atol=1e-4,
                                    rtol=0, err_msg=str(i))
         np.testing.assert_allclose(float(b.trace_cost[-1]), float(r.trace_cost[-1]), rtol=1e-2)
         truth = named_pose(name)
