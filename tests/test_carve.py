@@ -377,16 +377,21 @@ def test_capacity_forms():
 
 def test_carving_twice_compiles_once():
     cams, masks, _ = small_masks(SIM[1] if SIM else "spread")
+    from jaxhand import program_cache
+
+    def programs():  # the core traced here, or read from the program store (a second suite run)
+        return C.trace_count("carve") + program_cache.stats()["loaded"]
+
     C.carve(masks, cams, level=6)
-    n = C.trace_count("carve")
+    n = programs()
     other = small_masks(SIM[0] if SIM else "open")[1]
     a = C.carve(masks, cams, level=6)
     b = C.carve(other, cams, level=6)
     C.carve(masks.astype(bool), cams, level=6)
-    assert C.trace_count("carve") == n
+    assert programs() == n
     assert a.n_occupied != b.n_occupied
-    C.carve(masks, cams, level=6, capacity=4099)  # a new static configuration: one trace, counted
-    assert C.trace_count("carve") == n + 1
+    C.carve(masks, cams, level=6, capacity=4099)  # a new static configuration: one program, counted
+    assert programs() == n + 1
 
 
 def test_batch_equals_frames():

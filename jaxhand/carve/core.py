@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..program_cache import cached_jit
 from .capacity import HEAD_LEVELS
 from .octant import classify_children, classify_level
 from .voxels import CHILD_BITS, GRAY, UNUSED, VoxelModel, pack_codes, unpack_codes
@@ -133,12 +134,47 @@ def jit_cpu(f):
     return jax.jit(f, compiler_options=opts) if opts else jax.jit(f)
 
 
+def _carve_arrays(sat, K, dist, R, t, origin, pads, *, size, level, capacity, H, W, head, distorted, batched):
+    """:func:`carve_core` (mapped over a leading frame axis of ``sat`` when ``batched``) as
+    plain arrays: ``(parents, colours, ngray)``, what the program store
+    (:mod:`jaxhand.program_cache`) can keep; :func:`core_function` makes the model of them."""
+    def one(sat_b):
+        vm, ngray = carve_core(sat_b, K, dist, R, t, origin, pads, size=size, level=level, capacity=capacity,
+                               H=H, W=W, head=head, distorted=distorted)
+        return vm.parents, vm.colours, ngray
+
+    return jax.vmap(one)(sat) if batched else one(sat)
+
+
+_carve_arrays.__name__ = carve_core.__name__  # JAX's trace events (trace_count) name the core
+
+
+@functools.lru_cache(maxsize=1)
+def _stored_core():
+    """:func:`_carve_arrays` jitted with :data:`CPU_OPTIONS` (where accepted) and kept in the
+    program store, so that a second process loads the traced carve instead of tracing it."""
+    opts = _compiler_options()
+    kw = {"compiler_options": opts} if opts else {}
+    return cached_jit(_carve_arrays, static_argnames=("size", "level", "capacity", "H", "W", "head", "distorted",
+                                                      "batched"), **kw)
+
+
 @functools.lru_cache(maxsize=64)
 def core_function(size, level, capacity, H, W, batched, distorted):
-    """The jitted :func:`carve_core` for one static configuration (cached); ``batched``
-    maps it over a leading frame axis of the tables (cameras and workspace shared)."""
-    f = functools.partial(carve_core, size=size, level=level, capacity=capacity, H=H, W=W, head=HEAD_LEVELS,
-                          distorted=distorted)
-    if batched:
-        f = jax.vmap(f, in_axes=(0, None, None, None, None, None, None))
-    return jit_cpu(f)
+    """The jitted :func:`carve_core` for one static configuration (cached): ``(sat, K, dist,
+    R, t, origin, pads) -> (VoxelModel, ngray)``; ``batched`` maps it over a leading frame
+    axis of the tables (cameras and workspace shared; the model's origin is repeated per
+    frame, as ``vmap`` gives it)."""
+    f = _stored_core()
+    capacity = tuple(int(c) for c in capacity)
+
+    def run(sat, K, dist, R, t, origin, pads):
+        parents, colours, ngray = f(sat, K, dist, R, t, origin, pads, size=size, level=level, capacity=capacity,
+                                    H=H, W=W, head=HEAD_LEVELS, distorted=distorted, batched=batched)
+        o = jnp.asarray(origin)
+        if batched:
+            o = jnp.broadcast_to(o, (ngray.shape[0], 3))
+        vm = VoxelModel(tuple(parents), tuple(colours), o, size=size, level=level, capacity=capacity)
+        return vm, ngray
+
+    return run

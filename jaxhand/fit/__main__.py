@@ -30,6 +30,7 @@ from ..capture import read_capture
 from ..config import load_config
 from ..errors import JaxhandError
 from ..files import writable_folder, write_json_atomic
+from ..program_cache import cached_jit
 from ..hand import DOF_NAMES, TIP_NAMES, default_hand, export_mesh, fingertips, joint_positions, mirror_hand
 from ..hand.profile import load_profile, save_profile
 from ..sim import base_pose, default_scene, named_pose, render_silhouettes
@@ -411,10 +412,15 @@ def _run_calibrate(args, job: _Job) -> int:
     return 0
 
 
+@cached_jit
+def _tips_and_joints(model, pose):
+    """Fingertips (5, 3) and joint centres (B, 3) mm of one pose: one compiled program."""
+    return fingertips(model, pose), joint_positions(model, pose)
+
+
 def _result_doc(model, res, truth, frame, fs) -> dict:
     pose = np.asarray(res.pose, np.float64)
-    tips = np.asarray(fingertips(model, jnp.asarray(pose, jnp.float32)), np.float64)
-    joints = np.asarray(joint_positions(model, jnp.asarray(pose, jnp.float32)), np.float64)
+    tips, joints = (np.asarray(a, np.float64) for a in _tips_and_joints(model, jnp.asarray(pose, jnp.float32)))
     it = int(res.iterations)
     doc = {
         "frame": frame, "method": res.method, "level": fs.level,

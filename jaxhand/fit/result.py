@@ -17,10 +17,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..hand import DOF_NAMES, N_DOF, fingertips
+from ..program_cache import cached_jit
 from ..hand.skeleton import LENGTH_DOFS
 from .pose import FINGER_SLICE
 
-__all__ = ["FitResult", "BatchFitResult", "fit_status", "pose_errors"]
+__all__ = ["FitResult", "BatchFitResult", "fit_status", "pose_errors", "batch_fingertips"]
 
 
 def fit_status(done: bool, ok: bool) -> str:
@@ -116,6 +117,13 @@ class BatchFitResult(_Traced):
         return [self.result(i) for i in range(len(self))]
 
 
+@cached_jit
+def batch_fingertips(model, poses):
+    """Fingertips ``(N, 5, 3)`` mm of ``poses (N, 31)``: one compiled program (kept on disk,
+    :mod:`jaxhand.program_cache`) instead of the forward kinematics op by op."""
+    return jax.vmap(lambda q: fingertips(model, q))(poses)
+
+
 def pose_errors(pose, truth, model=None) -> dict:
     """Errors of ``pose`` against ``truth`` (both (31,) or (T, 31)): per-DOF absolute
     angle error in degrees over the 25 finger DOFs (``per_dof_deg``), their mean and max,
@@ -126,9 +134,9 @@ def pose_errors(pose, truth, model=None) -> dict:
     err = np.degrees(np.abs(p[..., FINGER_SLICE] - t[..., FINGER_SLICE]))
     out = {"per_dof_deg": err, "mean_deg": err.mean(-1), "max_deg": err.max(-1)}
     if model is not None:
-        tip = jax.vmap(lambda q: fingertips(model, q))
-        a = np.asarray(tip(jnp.asarray(p.reshape(-1, N_DOF), jnp.float32)))
-        b = np.asarray(tip(jnp.asarray(t.reshape(-1, N_DOF), jnp.float32)))
-        e = np.linalg.norm(a - b, axis=-1).mean(-1)
+        n = p.reshape(-1, N_DOF).shape[0]
+        both = np.concatenate([p.reshape(-1, N_DOF), t.reshape(-1, N_DOF)])  # one call for both
+        tips = np.asarray(batch_fingertips(model, jnp.asarray(both, jnp.float32)))
+        e = np.linalg.norm(tips[:n] - tips[n:], axis=-1).mean(-1)
         out["tip_mm"] = e.reshape(p.shape[:-1])
     return out
