@@ -8,12 +8,16 @@ calls). What it does not hold: the octree or how occupancy is computed
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-import trimesh
 
 from ..errors import CarveError
 
 __all__ = ["occupancy_mesh"]
+
+if TYPE_CHECKING:
+    import trimesh
 
 
 def occupancy_mesh(occ: np.ndarray, origin, h: float, method: str = "boxes") -> trimesh.Trimesh:
@@ -21,6 +25,8 @@ def occupancy_mesh(occ: np.ndarray, origin, h: float, method: str = "boxes") -> 
     spanning ``origin + h * [i, j, k]`` to ``+ h``): ``"boxes"`` (the exposed faces of the
     occupied voxels, watertight, outward-facing) or ``"marching_cubes"`` (needs
     scikit-image). An empty grid gives an empty mesh."""
+    import trimesh  # noqa: PLC0415 (imported on first use: it brings scipy.spatial, ~0.8 s at start)
+
     o = np.asarray(origin, np.float64)
     if not occ.any():
         return trimesh.Trimesh(np.zeros((0, 3)), np.zeros((0, 3), np.int64))
@@ -38,6 +44,8 @@ def occupancy_mesh(occ: np.ndarray, origin, h: float, method: str = "boxes") -> 
 
 
 def _box_mesh(occ, origin, h):
+    import trimesh  # noqa: PLC0415 (on first use, as above)
+
     p = np.pad(occ, 1)
     quads = []
     # For each axis and side: faces between an occupied cell and an empty neighbour.

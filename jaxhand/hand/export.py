@@ -1,11 +1,13 @@
-"""Export a posed hand through trimesh (PLY, GLB, OBJ, STL)."""
+"""Export a posed hand through trimesh (PLY, GLB, OBJ, STL).
+
+trimesh is imported on the first export, not with the package: it brings ``scipy.spatial``
+(~0.8 s of every command's start on a 2-core CPU, for a feature most runs do not use)."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 import numpy as np
-import trimesh
 
 from ..errors import JaxhandError
 from ..files import write_bytes_atomic
@@ -16,6 +18,8 @@ _FORMATS = {".ply": "ply", ".glb": "glb", ".obj": "obj", ".stl": "stl"}
 
 def posed_trimesh(model, pose):
     """A ``trimesh.Trimesh`` of the hand at ``pose`` (world mm), via :func:`skin`."""
+    import trimesh  # noqa: PLC0415 (see the module docstring)
+
     v = np.asarray(skin(model, np.asarray(pose, dtype=np.float32)), dtype=np.float64)
     return trimesh.Trimesh(v, model.faces, process=False)
 
