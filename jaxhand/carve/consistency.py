@@ -32,7 +32,7 @@ from ..camera import WORKSPACE_CENTER, WORKSPACE_SIZE_MM, Camera, project_numpy
 from ..errors import CarveError
 from ..render import rasterize
 from .api import carve
-from .mesh import occupancy_mesh
+from .mesh import box_faces
 
 __all__ = ["ViewReport", "Consistency", "view_consistency"]
 
@@ -68,11 +68,11 @@ def _hull_image(vm, cam: Camera, step: int) -> np.ndarray:
     occ = vm.occupancy()
     if not occ.any():
         return np.zeros((h, w), bool)
-    mesh = occupancy_mesh(occ, np.asarray(vm.origin, np.float64), vm.voxel_size)
-    uv, z = project_numpy(cam, np.asarray(mesh.vertices, np.float64))
+    verts, faces = box_faces(occ, np.asarray(vm.origin, np.float64), vm.voxel_size)
+    uv, z = project_numpy(cam, verts)
     if np.any(z <= 1.0):
         return np.ones((h, w), bool)  # a camera inside the hull sees it everywhere
-    return rasterize(uv / step, np.asarray(mesh.faces), w, h, cull=False) > 0
+    return rasterize(uv / step, faces, w, h, cull=False) > 0
 
 
 def view_consistency(masks, cameras: Sequence[Camera], *, level: int = 6, center=WORKSPACE_CENTER,

@@ -2,7 +2,7 @@
 faces, or marching cubes (scikit-image, optional).
 
 What it holds: :func:`occupancy_mesh` (what :meth:`jaxhand.carve.VoxelModel.to_trimesh`
-calls). What it does not hold: the octree or how occupancy is computed
+calls) and :func:`box_faces` (its boxes as plain arrays, what the view check rasterises). What it does not hold: the octree or how occupancy is computed
 (:mod:`jaxhand.carve.voxels`), or writing files (the CLI, :mod:`jaxhand.carve.cli`).
 """
 
@@ -14,7 +14,7 @@ import numpy as np
 
 from ..errors import CarveError
 
-__all__ = ["occupancy_mesh"]
+__all__ = ["occupancy_mesh", "box_faces"]
 
 if TYPE_CHECKING:
     import trimesh
@@ -43,16 +43,23 @@ def occupancy_mesh(occ: np.ndarray, origin, h: float, method: str = "boxes") -> 
     return _box_mesh(occ, o, h)
 
 
-def _box_mesh(occ, origin, h):
-    import trimesh  # noqa: PLC0415 (on first use, as above)
-
-    p = np.pad(occ, 1)
+def box_faces(occ: np.ndarray, origin, h: float):
+    """The exposed faces of the occupied voxels of ``occ`` (as :func:`occupancy_mesh`'s
+    ``"boxes"``) as plain arrays: ``(verts (4F, 3) float64 world mm, faces (2F, 3))``,
+    outward-facing, each face's four corners its own (not merged; NumPy only, no trimesh:
+    what a rasteriser needs). Only the occupied voxels' bounding box is searched."""
+    occ = np.asarray(occ, bool)
+    if not occ.any():
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
+    lo = np.array([np.flatnonzero(occ.any(axis=tuple(b for b in range(3) if b != a)))[0] for a in range(3)])
+    hi = np.array([np.flatnonzero(occ.any(axis=tuple(b for b in range(3) if b != a)))[-1] for a in range(3)]) + 1
+    p = np.pad(occ[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]], 1)
     quads = []
     # For each axis and side: faces between an occupied cell and an empty neighbour.
     for ax in range(3):
         for side in (0, 1):
             nb = np.roll(p, -1 if side else 1, axis=ax)
-            cells = np.argwhere(p & ~nb) - 1  # back to unpadded indices
+            cells = np.argwhere(p & ~nb) - 1 + lo  # back to unpadded, uncropped indices
             if not len(cells):
                 continue
             u, w = [a for a in range(3) if a != ax]
@@ -69,9 +76,15 @@ def _box_mesh(occ, origin, h):
                 c = c[:, ::-1]
             quads.append(c)
     q = np.concatenate(quads)
-    verts = origin + q.reshape(-1, 3) * h
+    verts = np.asarray(origin, np.float64) + q.reshape(-1, 3) * h
     idx = np.arange(len(q) * 4).reshape(-1, 4)
-    faces = np.concatenate([idx[:, [0, 1, 2]], idx[:, [0, 2, 3]]])
+    return verts, np.concatenate([idx[:, [0, 1, 2]], idx[:, [0, 2, 3]]])
+
+
+def _box_mesh(occ, origin, h):
+    import trimesh  # noqa: PLC0415 (on first use, as above)
+
+    verts, faces = box_faces(occ, origin, h)
     mesh = trimesh.Trimesh(verts, faces, process=False)
     mesh.merge_vertices()
     return mesh

@@ -1,0 +1,144 @@
+"""Speed benchmark: the per-stage figures of the speed issue, each beside its target and its
+before figure, from one process on the built-in default scene (paper-mp10, the paper's
+4-view rig, level 7, the default settings).
+
+    python benchmarks/speed.py                 # 30 repeats of the short stages, 5 of the frame
+    python benchmarks/speed.py --repeat 100 --frames 10 --json runs/speed.json
+
+Measured here (median after a warm-up; the warm-up, i.e. tracing + compilation or loading
+from the cache, is reported apart in the last column):
+
+* carve at level 7 (``jaxhand.carve.carve``), 4 views, silhouettes given;
+* the distance field at level 7 and 8 (``jaxhand.field.build_field``, centred on the hand);
+* one residual-and-Jacobian evaluation of the ``lm`` objective (the jitted
+  ``residuals_and_jacobian``) and one LM step: the compiled solve (``solve_jit``) run for
+  ``1`` and ``1 + K`` steps from the same start, ``(t(1 + K) - t(1)) / K``;
+* the default cold frame (``fit_frame``: view check, carve, field, fit, quality), from the
+  base pose, its own time breakdown beside;
+* the first-run and second-run wall time of the README command are
+  ``benchmarks/startup.py``'s, tracking frames/s ``benchmarks/track.py``'s.
+
+A peer is run in the same process for the two stages whose targets are ratios of the
+machine's speed: the dense carve (``jaxhand.carve.dense``'s reference) beside the octree.
+Times on a shared machine are noisy: compare figures of one run only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxhand.carve import carve
+from jaxhand.carve.dense import carve_dense
+from jaxhand.field import build_field
+from jaxhand.fit import FitSettings, fit_frame, make_coverage
+from jaxhand.fit.api import hand_centre
+from jaxhand.fit.lm import _curl_starts, solve_jit, solve_length
+from jaxhand.fit.objective import _residuals_and_jacobian_jit, residual_args
+from jaxhand.fit.pose import free_dofs
+from jaxhand.sim import base_pose, default_scene, render_silhouettes
+
+#: target (ms), the issue's before figure
+TARGETS = {
+    "carve L7": (2.0, "2.55"),
+    "dense carve L7 (peer)": (None, "-"),
+    "field L7": (3.0, "-"),
+    "field L8": (15.0, "77"),
+    "residuals + Jacobian": (None, "1.4"),
+    "LM step": (0.6, "2.2"),
+    "cold frame (fit_frame)": (50.0, "264"),
+}
+
+
+def _timed(fn, repeat):
+    """(first call ms: the warm-up with its compile, median ms of ``repeat`` calls after it)."""
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn())
+    first = 1e3 * (time.perf_counter() - t0)
+    ts = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn())
+        ts.append(1e3 * (time.perf_counter() - t0))
+    return first, float(np.median(ts))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--repeat", type=int, default=30, help="repeats of the short stages")
+    ap.add_argument("--frames", type=int, default=5, help="repeats of the cold frame")
+    ap.add_argument("--steps", type=int, default=20, help="K: the LM steps timed beyond the first")
+    ap.add_argument("--json", default=None, help="also write the figures here")
+    a = ap.parse_args(argv)
+
+    model, cams, pose = default_scene()
+    masks = render_silhouettes(model, pose, cams)
+    fs = FitSettings()
+    rows = {}
+    rows["carve L7"] = _timed(lambda: carve(masks, cams, level=7).colours, a.repeat)
+    rows["dense carve L7 (peer)"] = _timed(lambda: carve_dense(masks, cams, level=7), max(3, a.repeat // 5))
+    vm7, vm8 = carve(masks, cams, level=7), carve(masks, cams, level=8)
+    p0 = jnp.asarray(base_pose())
+    c = hand_centre(model, p0)
+    rows["field L7"] = _timed(lambda: build_field(vm7, level=7, center=c).sdf, a.repeat)
+    rows["field L8"] = _timed(lambda: build_field(vm8, center=c).sdf, a.repeat)
+
+    field = build_field(vm7, center=c)
+    cov = make_coverage(masks, cams, fs.center)
+    s = fs.lm
+    free = free_dofs(s.freeze_wrist)
+    start, = _curl_starts(model, p0, (tuple(s.starts)[2],))  # a curled hypothesis: a real descent
+    args = residual_args(model, field, start, p0, cov, s)
+    x = start[jnp.asarray(free)]
+    kw = dict(free=tuple(free), objective=s.objective, forearm=bool(s.forearm), out_rows=int(s.out_rows),
+              sil_rows=int(s.sil_rows))
+    rows["residuals + Jacobian"] = _timed(lambda: _residuals_and_jacobian_jit(x, args, **kw), a.repeat)
+    L = solve_length(s)
+    k = min(a.steps, L - 1)
+
+    def run(cap):
+        return solve_jit(model, field, start, p0, cov, s, L, cap)
+
+    f1, t1 = _timed(lambda: run(1), a.repeat)
+    fk, tk = _timed(lambda: run(1 + k), max(5, a.repeat // 3))
+    it = int(run(1 + k)[3])
+    rows["LM step"] = (f1, (tk - t1) / max(1, it - 1))
+
+    last = {}
+
+    def frame():
+        res, _ = fit_frame(masks, cams, base_pose(), fs, model=model)
+        last["res"] = res
+        return res.pose
+
+    rows["cold frame (fit_frame)"] = _timed(frame, a.frames)
+
+    print(f"jaxhand speed, default scene (paper-mp10, 4 views), level 7, {jax.default_backend()} "
+          f"({jax.devices()[0].device_kind}); median of {a.repeat} (frame: {a.frames}) after a warm-up")
+    print(f"  {'what':26s} {'target ms':>10s} {'before (issue)':>15s} {'measured ms':>12s} {'warm-up ms':>11s}")
+    for name, (first, med) in rows.items():
+        tgt, before = TARGETS[name]
+        mark = "" if tgt is None else ("  met" if med <= tgt else "  missed")
+        print(f"  {name:26s} {('<= %g' % tgt) if tgt else '':>10s} {before:>15s} {med:12.2f} {first:11.0f}{mark}")
+    print(f"  LM step: {it - 1} steps timed beyond the first ({int(run(1)[3])} step run as the baseline)")
+    res = last["res"]
+    br = ", ".join(f"{k} {v:.1f}" for k, v in res.time_ms.items() if k != "total")
+    print(f"  the cold frame's own breakdown (ms, last run): {br}; {int(res.iterations)} LM iterations, "
+          f"quality {res.quality.flag}")
+    ratio = rows["dense carve L7 (peer)"][1] / rows["carve L7"][1]
+    print(f"  octree carve vs the dense reference in this run: {ratio:.1f}x faster")
+    if a.json:
+        from jaxhand.files import write_json_atomic
+        write_json_atomic(a.json, {"rows": {k: {"median_ms": v[1], "warmup_ms": v[0], "target_ms": TARGETS[k][0]}
+                                            for k, v in rows.items()},
+                                   "frame_breakdown_ms": res.time_ms, "backend": jax.default_backend()})
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
