@@ -26,7 +26,6 @@ Times on a shared machine are noisy: compare figures of one run only.
 from __future__ import annotations
 
 import argparse
-import json
 import time
 
 import jax
