@@ -4,6 +4,7 @@
     python benchmarks/foreign.py --quick            # two procedural hands, masks, 4 views
     python benchmarks/foreign.py --out runs/foreign # where captures, results and the table go
     python benchmarks/foreign.py --variants procedural0-right inspire_right   # colour / 3 views of two hands only
+    python benchmarks/foreign.py --config configs/fast.toml --out runs/foreign-fast   # another search
 
 Hands: the procedural population of ``procedural_hands.py`` (own proportions, surface and
 kinematics; rendered by jaxhand's rasteriser from their own meshes) and, after
@@ -26,7 +27,7 @@ per hand: the index MP differences ``mp10 - open`` and ``mp30 - open`` against 1
 from __future__ import annotations
 
 import argparse
-import json
+import dataclasses
 import math
 import sys
 import time
@@ -40,6 +41,7 @@ import foreign_cases as FC  # noqa: E402
 import robot_hands as RH  # noqa: E402
 
 from jaxhand.capture import read_capture  # noqa: E402
+from jaxhand.config import load_config  # noqa: E402
 from jaxhand.files import write_bytes_atomic, write_json_atomic  # noqa: E402
 from jaxhand.fit import FitSettings, ShapeSettings, fit_frame  # noqa: E402
 from jaxhand.fit.init import locate  # noqa: E402
@@ -99,14 +101,18 @@ def fit_capture(cap, settings: FitSettings, model=None) -> dict:
     return out
 
 
-def run_case(case, root: Path, level: int) -> dict:
+def run_case(case, root: Path, level: int, base: FitSettings | None = None) -> dict:
+    """One case fitted with the default model and with the profile calibrated on its open
+    frame; ``base``: the fit settings (default ``FitSettings()``; the level and the side
+    are set here)."""
     path = FC.write_case(case, root / "captures")
     cap = read_capture(path)
-    fs = FitSettings(level=level, side="auto")
+    base = base or FitSettings()
+    fs = dataclasses.replace(base, level=level, side="auto")
     t0 = time.perf_counter()
     default = fit_capture(cap, fs)
     profile = calibrate(cap, fs)
-    calibrated = fit_capture(cap, FitSettings(level=level), model=profile.model())
+    calibrated = fit_capture(cap, dataclasses.replace(base, level=level), model=profile.model())
     return {"case": case.name, "hand": case.hand, "kind": case.kind, "rig": case.rig, "side": case.side,
             "default": default, "calibrated": calibrated, "seconds": round(time.perf_counter() - t0, 1),
             "profile": {"scale": profile.scale, "palm_width": profile.palm_width}}
@@ -174,15 +180,18 @@ def main(argv=None) -> int:
                     help="only these hands (procedural<seed>-<side> or a robot hand name)")
     ap.add_argument("--variants", nargs="+", default=None, metavar="HAND",
                     help="the colour and 3-view cases only for these hands (default: every hand)")
+    ap.add_argument("--config", default=None, metavar="TOML",
+                    help="fit settings from this config's [fit] / [lm] / [paper] tables (e.g. another search)")
     a = ap.parse_args(argv)
     root = Path(a.out)
+    base = load_config(a.config).fit if a.config else FitSettings()
     why = RH.available()
     robots = not a.no_robots and why is None
     if not a.no_robots and why:
         print(f"robot hands left out: {why}")
     results = []
     for case in cases(a.quick, robots, a.hands, a.variants):
-        r = run_case(case, root, a.level)
+        r = run_case(case, root, a.level, base)
         results.append(r)
         c = r["calibrated"]
         print(f"{case.name:34s} default {np.mean([v['tip_mean'] for v in r['default'].values()]):5.1f} mm  "

@@ -27,7 +27,8 @@ from jaxhand.fit.track import TrackSettings, track
 from jaxhand.hand import default_hand
 from jaxhand.sim import render_silhouettes, sequence_poses
 
-STAGES = (("silhouettes / capture", ("silhouettes",)), ("voxel model (carve + field)", ("carve", "field")),
+STAGES = (("silhouettes / capture", ("silhouettes",)),
+          ("voxel model (carve + field + contours)", ("carve", "field", "coverage")),
           ("pose estimation (fit)", ("fit",)), ("total", ("total",)))
 
 
@@ -39,13 +40,13 @@ def _errors(model, poses, truth):
 def _table(rows):
     """rows: {column name: list of time_ms dicts}"""
     names = list(rows)
-    print(f"  {'stage (median ms)':30s}" + "".join(f"{n:>16s}" for n in names))
+    print(f"  {'stage (median ms)':40s}" + "".join(f"{n:>16s}" for n in names))
     for label, keys in STAGES:
         cells = []
         for n in names:
             t = rows[n]
-            cells.append(f"{np.median([sum(d[k] for k in keys) for d in t]):16.1f}" if t else f"{'-':>16s}")
-        print(f"  {label:30s}" + "".join(cells))
+            cells.append(f"{np.median([sum(d.get(k, 0.0) for k in keys) for d in t]):16.1f}" if t else f"{'-':>16s}")
+        print(f"  {label:40s}" + "".join(cells))
 
 
 def run_track(model, cams, masks, truth, fs, ts, label):

@@ -66,8 +66,9 @@ def contour_samples(mask, n: int = N_CONTOUR) -> np.ndarray:
 
 
 def stack_cameras(cameras) -> tuple:
-    """``(K (N, 3, 3), dist (N, 5), R (N, 3, 3), t (N, 3))`` of the cameras, float32."""
-    return tuple(jnp.stack([jnp.asarray(getattr(cm, f), jnp.float32) for cm in cameras])
+    """``(K (N, 3, 3), dist (N, 5), R (N, 3, 3), t (N, 3))`` of the cameras, float32
+    (stacked in NumPy, then one transfer each: no op-by-op dispatch per frame)."""
+    return tuple(jnp.asarray(np.stack([np.asarray(getattr(cm, f), np.float32) for cm in cameras]))
                  for f in ("K", "dist", "R", "t"))
 
 
@@ -76,8 +77,8 @@ def mm_per_px(cameras, center) -> jnp.ndarray:
     workspace centre): residuals measured in px are expressed in mm with it."""
     c = np.asarray(center, np.float64)
     out = [max(float((np.asarray(cam.R, np.float64) @ c + np.asarray(cam.t, np.float64))[2]), 1.0)
-           / float(cam.K[0, 0]) for cam in cameras]
-    return jnp.asarray(out, jnp.float32)
+           / float(np.asarray(cam.K)[0, 0]) for cam in cameras]
+    return jnp.asarray(np.asarray(out, np.float32))
 
 
 def outside_distance_image(mask, slack: float = 0.5) -> np.ndarray:

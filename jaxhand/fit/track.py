@@ -80,19 +80,28 @@ class _Prepared(NamedTuple):
     vm: object
     field: object
     times: dict
+    cov: object = None
 
 
 def _prepare(item, cameras, settings: FitSettings, center) -> _Prepared:
+    """One frame carved, with its field and (where the fit uses it) its coverage data:
+    the per-frame work that needs no pose, so the prefetch thread does it ahead."""
     name, masks, *rest = item
     t_sil = float(rest[0]) if rest else 0.0
     masks = np.asarray(masks)
     vm, field, t = carve_and_field(masks, cameras, settings, center=center)
-    return _Prepared(name, masks, vm, field, {"silhouettes": t_sil, **t})
+    cov = None
+    if needs_coverage("lm", settings.lm):
+        t0 = time.perf_counter()
+        cov = make_coverage(masks, cameras, settings.center)
+        t["coverage"] = elapsed_ms(t0)
+    return _Prepared(name, masks, vm, field, {"silhouettes": t_sil, **t}, cov)
 
 
 def _prepared_frames(frames, cameras, settings, ahead: int, center=None):
-    """The frames carved and with their fields, in order; ``ahead`` frames are prepared in
-    one background thread while the caller fits (the iterable is consumed in that thread)."""
+    """The frames carved, with their fields and coverage data, in order; ``ahead`` frames
+    are prepared in one background thread while the caller fits (the iterable is consumed
+    in that thread)."""
     it = iter(frames)
     if ahead <= 0:
         for item in it:
@@ -133,7 +142,6 @@ def track(frames: Iterable, cameras, init_pose, settings: FitSettings = FitSetti
     starts = (0.0, ts.curl, -ts.curl) if ts.curl > 0 else (0.0,)
     lm_warm = dataclasses.replace(lm_full, starts=starts, refine=(), start_steps=ts.hyp_steps, max_steps=ts.steps,
                                   w_prior=ts.smooth)
-    need_cov = needs_coverage("lm", settings.lm)
     cal = _Calibration(ts, settings, cameras, model.side, shape_settings)
     out: list[TrackFrame] = []
     prev, costs = None, []
@@ -142,7 +150,7 @@ def track(frames: Iterable, cameras, init_pose, settings: FitSettings = FitSetti
     centre = hand_centre(model, jnp.asarray(pose0))
     for p in _prepared_frames(frames, cameras, settings, ts.prefetch, centre):
         t0 = time.perf_counter()
-        cov = make_coverage(p.masks, cameras, settings.center) if need_cov else None
+        cov = p.cov
         reason = "first" if prev is None else ""
         if prev is not None:
             res = fit_lm(model, p.field, prev, lm_warm, coverage=cov)
