@@ -57,7 +57,7 @@ def test_tracking_accuracy_and_cold_fitting(seq, tracked, hand, cams4):
     assert err[[7, 9]].mean() <= cold_err.mean() + 1.0, (err[[7, 9]], cold_err)
     for f in tracked:
         t = f.result.time_ms
-        assert set(t) == {"silhouettes", "carve", "field", "fit", "total"}
+        assert set(t) == {"silhouettes", "carve", "field", "coverage", "fit", "total"}  # coverage: made ahead
         assert t["total"] >= t["fit"] > 0
 
 
