@@ -37,8 +37,8 @@ from jaxhand.carve.dense import carve_dense
 from jaxhand.field import build_field
 from jaxhand.fit import FitSettings, fit_frame, make_coverage
 from jaxhand.fit.api import hand_centre
-from jaxhand.fit.lm import _curl_starts, solve_jit, solve_length
-from jaxhand.fit.objective import _residuals_and_jacobian_jit, residual_args
+from jaxhand.fit.lm import curl_start, solve_jit, solve_length
+from jaxhand.fit.objective import residual_args, residuals_and_jacobian
 from jaxhand.fit.pose import free_dofs
 from jaxhand.sim import base_pose, default_scene, render_silhouettes
 
@@ -91,12 +91,13 @@ def main(argv=None) -> int:
     cov = make_coverage(masks, cams, fs.center)
     s = fs.lm
     free = free_dofs(s.freeze_wrist)
-    start, = _curl_starts(model, p0, (tuple(s.starts)[2],))  # a curled hypothesis: a real descent
+    start = curl_start(model, p0, tuple(s.starts)[2])  # a curled hypothesis: a real descent
     args = residual_args(model, field, start, p0, cov, s)
     x = start[jnp.asarray(free)]
     kw = dict(free=tuple(free), objective=s.objective, forearm=bool(s.forearm), out_rows=int(s.out_rows),
               sil_rows=int(s.sil_rows))
-    rows["residuals + Jacobian"] = _timed(lambda: _residuals_and_jacobian_jit(x, args, **kw), a.repeat)
+    rj = jax.jit(residuals_and_jacobian, static_argnames=tuple(kw))
+    rows["residuals + Jacobian"] = _timed(lambda: rj(x, args, **kw), a.repeat)
     L = solve_length(s)
     k = min(a.steps, L - 1)
 
