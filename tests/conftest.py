@@ -10,16 +10,6 @@ os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 # caller wins.
 _CACHE = Path(__file__).resolve().parent.parent / ".jax_cache"
 os.environ.setdefault("JAXHAND_CACHE_DIR", str(_CACHE))
-# The suite is bound by XLA compilation (~880 of ~1400 CPU-s), and XLA's CPU fusion
-# emitters are its slow part: with the classic loop emitters (what the carving cores of
-# jaxhand.carve.core compile with for every user) the same test files compiled 20-26 %
-# faster (tests/test_fit_batch.py's two vmap tests 92 -> 68 s, the explicit-Jacobian test
-# 52 -> 44 s, one after the other on the 2-core machine). Only code generation changes,
-# not what is computed; every process the suite starts inherits it. An XLA_FLAGS that
-# already names the option wins.
-_EMITTERS = "--xla_cpu_use_fusion_emitters"
-if _EMITTERS not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" {_EMITTERS}=false").strip()
 
 import numpy as np
 import pytest

@@ -305,8 +305,7 @@ def background(tmp_path_factory):
     cfg_file.write_text(_toml(DIST))
     port = _free_port()
     out = tmp / "dist"
-    # the suite's XLA flags (tests/conftest.py) kept, so both sides compile alike
-    env = _env(XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip())
+    env = _env(XLA_FLAGS="--xla_force_host_platform_device_count=2")
     procs = [_Proc([sys.executable, "-m", "jaxhand.sweep", "--config", str(cfg_file), "--out", str(out),
                     "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2", "--process-id", str(i)], env)
              for i in range(2)]
