@@ -126,12 +126,17 @@ def _compiler_options() -> dict | None:
         return None
 
 
+def _cpu_kwargs() -> dict:
+    """``jax.jit`` keyword arguments that give :data:`CPU_OPTIONS` where accepted (else none)."""
+    opts = _compiler_options()
+    return {"compiler_options": opts} if opts else {}
+
+
 def jit_cpu(f):
     """``jax.jit(f)`` with :data:`CPU_OPTIONS` where the backend is the CPU and this jaxlib
-    accepts them. The octree and the dense reference both compile through it, so that the
-    two round identically."""
-    opts = _compiler_options()
-    return jax.jit(f, compiler_options=opts) if opts else jax.jit(f)
+    accepts them. The octree (through the program store, :func:`core_function`) and the
+    dense reference both compile with them, so that the two round identically."""
+    return jax.jit(f, **_cpu_kwargs())
 
 
 def _carve_arrays(sat, K, dist, R, t, origin, pads, *, size, level, capacity, H, W, head, distorted, batched):
@@ -153,10 +158,8 @@ _carve_arrays.__name__ = carve_core.__name__  # JAX's trace events (trace_count)
 def _stored_core():
     """:func:`_carve_arrays` jitted with :data:`CPU_OPTIONS` (where accepted) and kept in the
     program store, so that a second process loads the traced carve instead of tracing it."""
-    opts = _compiler_options()
-    kw = {"compiler_options": opts} if opts else {}
     return cached_jit(_carve_arrays, static_argnames=("size", "level", "capacity", "H", "W", "head", "distorted",
-                                                      "batched"), **kw)
+                                                      "batched"), **_cpu_kwargs())
 
 
 @functools.lru_cache(maxsize=64)

@@ -2,7 +2,8 @@
 faces, or marching cubes (scikit-image, optional).
 
 What it holds: :func:`occupancy_mesh` (what :meth:`jaxhand.carve.VoxelModel.to_trimesh`
-calls) and :func:`box_faces` (its boxes as plain arrays, what the view check rasterises). What it does not hold: the octree or how occupancy is computed
+calls) and :func:`box_faces` (its boxes as plain arrays, what the view check rasterises).
+What it does not hold: the octree or how occupancy is computed
 (:mod:`jaxhand.carve.voxels`), or writing files (the CLI, :mod:`jaxhand.carve.cli`).
 """
 
@@ -51,8 +52,9 @@ def box_faces(occ: np.ndarray, origin, h: float):
     occ = np.asarray(occ, bool)
     if not occ.any():
         return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
-    lo = np.array([np.flatnonzero(occ.any(axis=tuple(b for b in range(3) if b != a)))[0] for a in range(3)])
-    hi = np.array([np.flatnonzero(occ.any(axis=tuple(b for b in range(3) if b != a)))[-1] for a in range(3)]) + 1
+    used = [np.flatnonzero(occ.any(axis=tuple(b for b in range(3) if b != a))) for a in range(3)]
+    lo = np.array([u[0] for u in used])
+    hi = np.array([u[-1] for u in used]) + 1
     p = np.pad(occ[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]], 1)
     quads = []
     # For each axis and side: faces between an occupied cell and an empty neighbour.
