@@ -105,9 +105,9 @@ def main(argv=None) -> int:
         return solve_jit(model, field, start, p0, cov, s, L, cap)
 
     f1, t1 = _timed(lambda: run(1), a.repeat)
-    fk, tk = _timed(lambda: run(1 + k), max(5, a.repeat // 3))
-    it = int(run(1 + k)[3])
-    rows["LM step"] = (f1, (tk - t1) / max(1, it - 1))
+    _, tk = _timed(lambda: run(1 + k), max(5, a.repeat // 3))
+    i1, it = int(run(1)[3]), int(run(1 + k)[3])  # the steps each actually took
+    rows["LM step"] = (f1, (tk - t1) / max(1, it - i1))
 
     last = {}
 
@@ -125,7 +125,7 @@ def main(argv=None) -> int:
         tgt, before = TARGETS[name]
         mark = "" if tgt is None else ("  met" if med <= tgt else "  missed")
         print(f"  {name:26s} {('<= %g' % tgt) if tgt else '':>10s} {before:>15s} {med:12.2f} {first:11.0f}{mark}")
-    print(f"  LM step: {it - 1} steps timed beyond the first ({int(run(1)[3])} step run as the baseline)")
+    print(f"  LM step: {it - i1} steps timed beyond the baseline's {i1}")
     res = last["res"]
     br = ", ".join(f"{k} {v:.1f}" for k, v in res.time_ms.items() if k != "total")
     print(f"  the cold frame's own breakdown (ms, last run): {br}; {int(res.iterations)} LM iterations, "
