@@ -43,6 +43,7 @@ import numpy as np
 from jax import export
 
 from .compile_cache import cache_dir, switched_off
+from .cpu_options import any_traced, lazy_jit, top_level_jit
 from .files import write_bytes_atomic
 from .tracing import is_traced
 
@@ -213,18 +214,27 @@ class _Runner:
         return jax.tree.unflatten(self._out_td, out)
 
 
-def cached_jit(fun=None, *, static_argnames=(), **jit_kwargs):
+def cached_jit(fun=None, *, static_argnames=(), cpu_options=None, **jit_kwargs):
     """``jax.jit(fun, static_argnames=..., **jit_kwargs)`` whose eager calls keep the traced
     program on disk (see the module docstring); usable as a decorator, with or without
-    arguments. The returned function has the jitted function's ``trace`` / ``lower``."""
+    arguments. ``cpu_options``: XLA options its eager calls compile with on the CPU
+    (``jaxhand.cpu_options.jit_kwargs``; a call inside a trace is inlined plainly, as JAX
+    allows compiler options on a top-level ``jit`` only). The returned function has the
+    eager jitted function's ``trace`` / ``lower``."""
     if fun is None:
-        return functools.partial(cached_jit, static_argnames=static_argnames, **jit_kwargs)
+        return functools.partial(cached_jit, static_argnames=static_argnames, cpu_options=cpu_options,
+                                 **jit_kwargs)
     static = tuple([static_argnames] if isinstance(static_argnames, str) else static_argnames)
-    jitted = jax.jit(fun, static_argnames=static, **jit_kwargs)
+    nested = jax.jit(fun, static_argnames=static, **jit_kwargs)
+    if cpu_options:
+        eager = lazy_jit(fun, cpu_options, static_argnames=static, **jit_kwargs)
+    else:
+        eager = lambda: (nested, jit_kwargs)  # noqa: E731
     sig = inspect.signature(fun)
     names = [n for n, p in sig.parameters.items() if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
     if len(names) != len(sig.parameters):  # *args / **kwargs: not bound by name
-        return jitted
+        return nested if not cpu_options else top_level_jit(fun, options=cpu_options, static_argnames=static,
+                                                            **jit_kwargs)
     n_positional = sum(p.kind is p.POSITIONAL_OR_KEYWORD for p in sig.parameters.values())
     defaults = {n: p.default for n, p in sig.parameters.items() if p.default is not p.empty}
     dyn_names = tuple(n for n in names if n not in static)
@@ -233,28 +243,29 @@ def cached_jit(fun=None, *, static_argnames=(), **jit_kwargs):
     @functools.wraps(fun)
     def call(*args, **kwargs):
         where = programs_dir()
+        jitted, kw = eager()
         if where is None or len(args) > n_positional or not set(kwargs) <= set(names):
-            return _plain(jitted, args, kwargs)
+            return nested(*args, **kwargs) if any_traced(args, kwargs) else _plain(jitted, args, kwargs)
         given = {**defaults, **dict(zip(names, args)), **kwargs}
         if len(given) != len(names):  # a missing argument: jit's own error
             return jitted(*args, **kwargs)
         leaves, in_td = jax.tree.flatten(tuple(given[n] for n in dyn_names))
         if any(map(is_traced, leaves)):
-            return jitted(*args, **kwargs)
+            return nested(*args, **kwargs)
         leaves = [x if isinstance(x, jax.Array) else _host(x) for x in leaves]
         statics = tuple((n, given[n]) for n in names if n in static)
         key = (in_td, tuple((x.shape, x.dtype) for x in leaves), statics)
         runner = runners.get(key)
         if runner is None:
             avals = tuple(jax.ShapeDtypeStruct(x.shape, x.dtype) for x in leaves)
-            runner = runners[key] = _runner(fun, where, dyn_names, dict(statics), in_td, avals, jit_kwargs)
+            runner = runners[key] = _runner(fun, where, dyn_names, dict(statics), in_td, avals, kw)
         if runner is False:
             return _plain(jitted, args, kwargs)
         return runner(leaves)
 
-    call.trace = jitted.trace
-    call.lower = jitted.lower
-    call.jitted = jitted
+    call.trace = lambda *a, **k: eager()[0].trace(*a, **k)
+    call.lower = lambda *a, **k: eager()[0].lower(*a, **k)
+    call.jitted = nested
     return call
 
 

@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..cpu_options import jit_kwargs
 from ..program_cache import cached_jit
 from .capacity import HEAD_LEVELS
 from .octant import classify_children, classify_level
@@ -114,22 +115,9 @@ fusion emitters here; min/max need no NaN propagation (every value is finite); 5
 vectors."""
 
 
-@functools.lru_cache(maxsize=1)
-def _compiler_options() -> dict | None:
-    """The CPU options when this jaxlib accepts them (checked once on a tiny function)."""
-    if jax.default_backend() != "cpu":
-        return None
-    try:
-        jax.jit(lambda x: jnp.minimum(x, 1.0), compiler_options=CPU_OPTIONS)(jnp.zeros(8)).block_until_ready()
-        return dict(CPU_OPTIONS)
-    except Exception:  # an unknown option on another jaxlib: plain compilation
-        return None
-
-
 def _cpu_kwargs() -> dict:
     """``jax.jit`` keyword arguments that give :data:`CPU_OPTIONS` where accepted (else none)."""
-    opts = _compiler_options()
-    return {"compiler_options": opts} if opts else {}
+    return jit_kwargs(CPU_OPTIONS)
 
 
 def jit_cpu(f):

@@ -25,13 +25,13 @@ the per-frame cores are :func:`jaxhand.fit.paper.paper_core` and
 
 from __future__ import annotations
 
-import functools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from ..cpu_options import top_level_jit
 from ..errors import FitError
 from ..hand import N_DOF, HandModel
 from .coverage import empty_coverage
@@ -107,7 +107,7 @@ def _place(tree, n_dev: int, spec: PartitionSpec):
     return jax.device_put(tree, NamedSharding(mesh, spec))
 
 
-@functools.partial(jax.jit, static_argnames=("method", "settings"))
+@top_level_jit(static_argnames=("method", "settings"))
 def vmapped_core(model, fields, poses, coverages, *, method: str, settings):
     """The method's per-frame core (:func:`~jaxhand.fit.paper.paper_core` or
     :func:`~jaxhand.fit.lm.lm_core`) vmapped over stacked ``fields``, ``poses`` (B, 31)

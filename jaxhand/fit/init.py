@@ -20,7 +20,6 @@ voxel cost, kept for callers without masks). It does not fit the fingers (that i
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 from typing import NamedTuple, Sequence
 
@@ -30,6 +29,7 @@ import numpy as np
 
 from ..camera import Camera
 from ..carve import carve
+from ..cpu_options import top_level_jit
 from ..errors import FitError
 from ..field import build_field
 from ..geometry import matrix_to_rotvec, rotation_about
@@ -98,7 +98,7 @@ def start_hypotheses(vm, model: HandModel, *, turns: int = 4, curls=(0.0,)) -> n
     return np.stack(out).astype(np.float32)
 
 
-@functools.partial(jax.jit, static_argnames=("settings",))
+@top_level_jit(static_argnames=("settings",))
 def refine_starts(model, field, starts, cover, settings: LMSettings):
     """Every start (K, 31) refined by ``settings.max_steps`` LM steps in one batch:
     ``(poses (K, 31), costs (K,))``. ``settings`` should free the wrist."""

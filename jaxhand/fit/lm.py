@@ -27,6 +27,7 @@ import jax.numpy as jnp
 import lineax as lx
 import optimistix as optx
 
+from ..cpu_options import FITTER_OPTIONS
 from ..errors import FitError
 from ..field import Field
 from ..program_cache import cached_jit
@@ -106,7 +107,7 @@ def solve(model, field, pose0, prior, cover, settings: LMSettings, max_steps: in
 
 #: :func:`solve` jitted: ``settings`` and ``max_steps`` static, ``cap`` traced, so the
 #: hypothesis, polish and refine solves of a fit (called one by one) share one program.
-solve_jit = cached_jit(solve, static_argnames=("settings", "max_steps"))
+solve_jit = cached_jit(solve, static_argnames=("settings", "max_steps"), cpu_options=FITTER_OPTIONS)
 
 
 def digit_costs(model, field, hp, cover, settings: LMSettings):
@@ -158,7 +159,7 @@ def solve_length(settings: LMSettings) -> int:
     return max(settings.max_steps, settings.start_steps, settings.refine_steps, settings.refine_polish)
 
 
-@cached_jit(static_argnames=("curls",))
+@cached_jit(static_argnames=("curls",), cpu_options=FITTER_OPTIONS)
 def _curl_starts(model, center, curls):
     return tuple(curl_start(model, center, c) for c in curls)
 
@@ -175,7 +176,7 @@ def _solve_starts(model, field, starts, prior, cover, settings, length, cap):
     return [solve_jit(model, field, s0, prior, cover, settings, length, cap) for s0 in starts]
 
 
-@cached_jit(static_argnames=("settings", "rows"))
+@cached_jit(static_argnames=("settings", "rows"), cpu_options=FITTER_OPTIONS)
 def _pick(model, field, outs, cover, settings, rows):
     """From the solved hypotheses (stacked, or a list of one output each): per digit the
     hypothesis that explains that digit's data best, combined into one pose; the rows of
@@ -208,7 +209,7 @@ def hypotheses_round(model, field, center, prior, cover, settings, curls, hsteps
     return pose, [(tp1, tc1, hsteps + 1), (tp2, tc2, polish_steps + 1)], [it1, it2], done
 
 
-@cached_jit(static_argnames=("rows",))
+@cached_jit(static_argnames=("rows",), cpu_options=FITTER_OPTIONS)
 def _finish(model, field, pose, segments, its, rows):
     """The kept trace (the segments' first ``rows`` rows each, concatenated), its inside
     rate, the iterations' sum and whether the fit is finite."""

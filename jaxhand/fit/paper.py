@@ -25,12 +25,12 @@ repeat the final state, so batches of frames share one compiled loop) and
 
 from __future__ import annotations
 
-import functools
 import math
 
 import jax
 import jax.numpy as jnp
 
+from ..cpu_options import top_level_jit
 from ..errors import FitError
 from ..field import Field, field_direction, field_inside
 from ..hand import HandModel, forward_kinematics, skin
@@ -119,7 +119,7 @@ def paper_step(model: HandModel, field: Field, pose, settings: PaperSettings):
     return new, cost, rate, n_out
 
 
-@functools.partial(jax.jit, static_argnames=("settings",))
+@top_level_jit(static_argnames=("settings",))
 def paper_core(model, field, pose0, settings: PaperSettings):
     """The jitted literal fit from ``pose0`` (31,): ``(pose, trace_pose (T, 31),
     trace_cost (T,), trace_inside (T,), iterations, done, ok)`` with ``T = max_iter + 1``

@@ -1,0 +1,88 @@
+"""XLA compile options for jaxhand's programs on the CPU, where this jaxlib accepts them.
+
+What it holds: :data:`FITTER_OPTIONS` (the fitters' programs: the LM solve and its rounds,
+the start hypotheses, the literal fit, the batched cores), :func:`jit_kwargs`, the
+``jax.jit`` keyword arguments that give a set of options on the CPU backend and nothing
+elsewhere, or where this jaxlib refuses them (checked once per set on a tiny program), and
+:func:`lazy_jit` (such a ``jit`` made on first use) and
+:func:`top_level_jit`: JAX accepts compiler options on a top-level ``jit`` only, so a
+function that is also called inside other programs compiles with the options when it is
+called eagerly and traces plainly (inlined into its caller's program) otherwise.
+The carving cores' own set is ``jaxhand.carve.core.CPU_OPTIONS``;
+``jaxhand.program_cache.cached_jit`` takes a set too (``cpu_options=``).
+
+Why the fitters compile with XLA's classic loop emitters (``xla_cpu_use_fusion_emitters``
+off), by measurement on the 2-core target (docs/speed.md): their programs compile 20-40 %
+faster, which is most of a first run's wait, and run as fast; the field build, which runs
+~2x slower with them, keeps the default. Other backends (a GPU) compile as JAX does.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+
+from .tracing import is_traced
+
+__all__ = ["FITTER_OPTIONS", "jit_kwargs", "lazy_jit", "top_level_jit", "any_traced"]
+
+FITTER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+
+
+@functools.lru_cache(maxsize=8)
+def _accepted(items: tuple) -> dict | None:
+    if jax.default_backend() != "cpu":
+        return None
+    options = dict(items)
+    try:
+        jax.jit(lambda x: jnp.minimum(x, 1.0), compiler_options=options)(jnp.zeros(8)).block_until_ready()
+        return options
+    except Exception:  # an option this jaxlib does not know: plain compilation
+        return None
+
+
+def jit_kwargs(options: dict) -> dict:
+    """``{"compiler_options": options}`` where the backend is the CPU and this jaxlib
+    accepts ``options``; ``{}`` otherwise."""
+    opts = _accepted(tuple(sorted(options.items())))
+    return {"compiler_options": opts} if opts else {}
+
+
+def any_traced(args, kwargs) -> bool:
+    """Whether a leaf of the call's arguments is a tracer (the call is inside a trace)."""
+    return any(map(is_traced, jax.tree.leaves((args, kwargs))))
+
+
+def lazy_jit(fun, options: dict, **jit_kw):
+    """A function of no arguments that returns ``(jitted, kwargs)``: ``jax.jit(fun,
+    **kwargs)``, ``kwargs`` being ``jit_kw`` with :func:`jit_kwargs` of ``options``; made on
+    its first call, not here. (The check of the options starts JAX's backend, which must
+    not happen when a module is imported: a multi-process sweep calls
+    ``jax.distributed.initialize`` first.)"""
+
+    @functools.lru_cache(maxsize=1)
+    def make():
+        kw = {**jit_kw, **jit_kwargs(options)}
+        return jax.jit(fun, **kw), kw
+
+    return make
+
+
+def top_level_jit(fun=None, *, options: dict = FITTER_OPTIONS, **jit_kw):
+    """``jax.jit(fun, **jit_kw)`` that compiles with ``options`` (:func:`jit_kwargs`) when
+    called eagerly, and is the plain ``jax.jit`` under a trace (where JAX refuses compiler
+    options); usable as a decorator. It has the eager function's ``lower`` and ``trace``."""
+    if fun is None:
+        return functools.partial(top_level_jit, options=options, **jit_kw)
+    plain = jax.jit(fun, **jit_kw)
+    eager = lazy_jit(fun, options, **jit_kw)
+
+    @functools.wraps(fun)
+    def call(*args, **kwargs):
+        return (plain if any_traced(args, kwargs) else eager()[0])(*args, **kwargs)
+
+    call.lower = lambda *a, **k: eager()[0].lower(*a, **k)
+    call.trace = lambda *a, **k: eager()[0].trace(*a, **k)
+    return call
