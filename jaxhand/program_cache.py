@@ -258,7 +258,9 @@ def cached_jit(fun=None, *, static_argnames=(), cpu_options=None, **jit_kwargs):
         runner = runners.get(key)
         if runner is None:
             avals = tuple(jax.ShapeDtypeStruct(x.shape, x.dtype) for x in leaves)
-            runner = runners[key] = _runner(fun, where, dyn_names, dict(statics), in_td, avals, kw)
+            # the exported program's own jit takes the options, not the static names
+            opts = {k: v for k, v in kw.items() if k != "static_argnames"}
+            runner = runners[key] = _runner(fun, where, dyn_names, dict(statics), in_td, avals, opts)
         if runner is False:
             return _plain(jitted, args, kwargs)
         return runner(leaves)

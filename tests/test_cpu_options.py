@@ -1,7 +1,8 @@
 """XLA CPU options per program family (jaxhand.cpu_options): given where the CPU backend
 accepts them, left out where it does not; a function compiled with them eagerly is also
 callable inside another program (inlined plainly, as JAX allows compiler options on a
-top-level jit only), with the same values; so is a stored program (cached_jit)."""
+top-level jit only), with the same values; so is a stored program (cached_jit), which is
+kept in the store with its options."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxhand.cpu_options import FITTER_OPTIONS, any_traced, jit_kwargs, top_level_jit
+from jaxhand import program_cache
 from jaxhand.program_cache import cached_jit
 
 
@@ -40,7 +42,11 @@ def test_top_level_jit_eager_and_inside_other_programs():
 def test_a_stored_program_with_options_inside_other_programs():
     g = cached_jit(_f, static_argnames=("k",), cpu_options=FITTER_OPTIONS)
     x = jnp.linspace(0.0, 1.0, 5)
+    before = program_cache.stats()
     eager = np.asarray(g(x, k=2))
+    after = program_cache.stats()  # kept in the store (exported, or loaded from an earlier run), not run plainly
+    assert after["loaded"] + after["exported"] == before["loaded"] + before["exported"] + 1
+    assert after["plain"] == before["plain"]
     np.testing.assert_allclose(eager, np.cumsum(np.sin(np.linspace(0.0, 1.0, 5)) * 2), rtol=1e-5)
     np.testing.assert_allclose(np.asarray(jax.jit(lambda y: g(y, k=2))(x)), eager, rtol=1e-6)
     np.testing.assert_allclose(np.asarray(jax.grad(lambda y: g(y, k=2)[-1])(x)), 2 * np.cos(np.asarray(x)),
