@@ -1,6 +1,7 @@
 """Fitting: the torque/gradient identity, both methods on the paper's experiment, the
 reformulation on random natural poses, bad input, and the CLI."""
 
+import functools
 import json
 
 import jax
@@ -10,6 +11,7 @@ import pytest
 
 from jaxhand import FitError, JaxhandError
 from jaxhand.carve import carve
+from jaxhand.cpu_options import top_level_jit
 from jaxhand.field import build_field
 from jaxhand.fit import (FitSettings, LMSettings, PaperSettings, attraction_forces, fit_frame,
                          fit_lm, fit_paper, literal_torque, make_coverage, outside_penalty,
@@ -241,10 +243,14 @@ def test_explicit_jacobian_equals_autodiff(hand, field7, scene, cams4):
                                               (free_dofs(False), False, 256, 0), (free_dofs(False), True, 0, 128)):
         x = p[jnp.asarray(free)]
         kw = dict(free=free, objective="full", forearm=forearm, out_rows=out_rows, sil_rows=sil_rows)
-        # jitted: one compile instead of op-by-op dispatch of the whole forward-mode pass
-        J_ad = np.asarray(jax.jit(jax.jacfwd(lambda y: residuals(y, args, **kw)))(x))
-        r, J = residuals_and_jacobian(x, args, **kw)
-        np.testing.assert_allclose(np.asarray(r), np.asarray(residuals(x, args, **kw)), atol=1e-3)
+        # jitted (as the fitters compile): one compile each instead of op-by-op dispatch
+        def ad(y):  # the residuals' forward-mode Jacobian, and their values beside it
+            r_y = residuals(y, args, **kw)
+            return r_y, r_y
+
+        J_ad, r_ad = map(np.asarray, top_level_jit(jax.jacfwd(ad, has_aux=True))(x))
+        r, J = top_level_jit(functools.partial(residuals_and_jacobian, **kw))(x, args)
+        np.testing.assert_allclose(np.asarray(r), r_ad, atol=1e-3)
         assert np.abs(J_ad).max() > 10.0 and np.count_nonzero(J_ad) > 1000
         np.testing.assert_allclose(np.asarray(J), J_ad, atol=2e-3 * np.abs(J_ad).max())
         if sil_rows:  # the silhouette rows are there, some are outside a mask, and they move
