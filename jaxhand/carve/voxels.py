@@ -195,12 +195,14 @@ class VoxelModel(eqx.Module):
         """Dense finest-level occupancy (BLACK u GRAY), ``bool (2**L, 2**L, 2**L)`` indexed
         ``[i, j, k]`` along world x, y, z from the workspace's minimum corner."""
         self._single("occupancy()")
+        parents, colours = jax.device_get((self.parents, self.colours))  # one transfer, not one per level
         occ = np.zeros((1, 1, 1), bool)
         for lv in range(1, self.level + 1):
             occ = occ.repeat(2, 0).repeat(2, 1).repeat(2, 2)
-            coords, col = self.octants(lv)
+            col = np.asarray(colours[lv - 1])  # (8, P)
             sel = (col == BLACK) | ((col == GRAY) if lv == self.level else False)
-            c = coords[sel]
+            child, par = np.nonzero(sel)
+            c = 2 * unpack_codes(np.asarray(parents[lv - 1])[par]) + CHILD_BITS[child]
             occ[c[:, 0], c[:, 1], c[:, 2]] = True
         return occ
 
