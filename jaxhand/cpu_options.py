@@ -12,9 +12,12 @@ The carving cores' own set is ``jaxhand.carve.core.CPU_OPTIONS``;
 ``jaxhand.program_cache.cached_jit`` takes a set too (``cpu_options=``).
 
 Why the fitters compile with XLA's classic loop emitters (``xla_cpu_use_fusion_emitters``
-off), by measurement on the 2-core target (docs/speed.md): their programs compile 20-40 %
-faster, which is most of a first run's wait, and run as fast; the field build, which runs
-~2x slower with them, keeps the default. Other backends (a GPU) compile as JAX does.
+off), by measurement on the 2-core target (docs/speed.md, each against the other in one
+process): the LM programs compile 30-40 % faster, most of a first run's wait, and run 0-13 %
+slower a step; the literal fit compiles 40 % faster and runs 2.2x faster. The field build,
+which runs ~2x slower with them, keeps the default. Other backends (a GPU) compile as JAX
+does. ``JAXHAND_CPU_OPTIONS=off`` compiles every jaxhand program as JAX does (a long sweep
+or tracking run may prefer the LM's few percent; the carving cores then lose theirs).
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ import functools
 import jax
 import jax.numpy as jnp
 
+from .compile_cache import switched_off
 from .tracing import is_traced
 
 __all__ = ["FITTER_OPTIONS", "jit_kwargs", "lazy_jit", "top_level_jit", "any_traced"]
@@ -45,7 +49,10 @@ def _accepted(items: tuple) -> dict | None:
 
 def jit_kwargs(options: dict) -> dict:
     """``{"compiler_options": options}`` where the backend is the CPU and this jaxlib
-    accepts ``options``; ``{}`` otherwise."""
+    accepts ``options``; ``{}`` otherwise, or where ``JAXHAND_CPU_OPTIONS`` is off (read
+    when a program is first made)."""
+    if switched_off("JAXHAND_CPU_OPTIONS"):
+        return {}
     opts = _accepted(tuple(sorted(options.items())))
     return {"compiler_options": opts} if opts else {}
 

@@ -1,5 +1,5 @@
 """XLA CPU options per program family (jaxhand.cpu_options): given where the CPU backend
-accepts them, left out where it does not; a function compiled with them eagerly is also
+accepts them, left out where it does not or where the user turns them off; a function compiled with them eagerly is also
 callable inside another program (inlined plainly, as JAX allows compiler options on a
 top-level jit only), with the same values; so is a stored program (cached_jit), which is
 kept in the store with its options."""
@@ -19,10 +19,13 @@ def _f(x, k):
     return jnp.cumsum(jnp.sin(x) * k)
 
 
-def test_options_are_given_on_the_cpu_and_refused_ones_are_left_out():
+def test_options_are_given_on_the_cpu_and_refused_ones_are_left_out(monkeypatch):
     assert jax.default_backend() == "cpu"
     assert jit_kwargs(FITTER_OPTIONS) == {"compiler_options": FITTER_OPTIONS}
     assert jit_kwargs({"xla_cpu_no_such_option_anywhere": True}) == {}
+    monkeypatch.setenv("JAXHAND_CPU_OPTIONS", "off")
+    assert jit_kwargs(FITTER_OPTIONS) == {}
+    monkeypatch.delenv("JAXHAND_CPU_OPTIONS")
     assert not any_traced((np.ones(2), "a"), {"k": 3})
     seen = []
     jax.jit(lambda x: seen.append(any_traced((x,), {})) or x)(jnp.ones(2))
