@@ -20,6 +20,7 @@ The profiles and their files are :mod:`jaxhand.hand.profile`'s.
 from __future__ import annotations
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -156,10 +157,13 @@ def _shear_rows(template: HandModel) -> tuple[jnp.ndarray, tuple]:
     return jnp.stack([v / jnp.sum(v * v) if c >= 0 else z for v, c in zip(d, child)]), tuple(child)
 
 
+@jax.jit
 def reshape(template: HandModel, params: ShapeParams) -> HandModel:
     """The template deformed to the shape ``params`` (see the module docstring): new rest
     vertices, joint centres, thumb axes and fingertip offsets; weights, limits, faces and
-    every static field are the template's. Jittable and differentiable in ``params``."""
+    every static field are the template's. Jitted (its loop over the bones would be a few
+    hundred one-by-one operations, ~7 s of compiling them on a first eager call); inside
+    another ``jit`` it is traced inline. Differentiable in ``params``."""
     s = jnp.exp(params.log_scale)
     fac = _bone_factors(template, params) * s  # (B, 3)
     F = template.bone_frame  # (B, 3, 3), columns = axes
