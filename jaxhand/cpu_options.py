@@ -28,9 +28,9 @@ import jax
 import jax.numpy as jnp
 
 from .compile_cache import switched_off
-from .tracing import is_traced
+from .tracing import any_traced
 
-__all__ = ["FITTER_OPTIONS", "jit_kwargs", "lazy_jit", "top_level_jit", "any_traced"]
+__all__ = ["FITTER_OPTIONS", "jit_kwargs", "lazy_jit", "top_level_jit"]
 
 FITTER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 
@@ -57,22 +57,16 @@ def jit_kwargs(options: dict) -> dict:
     return {"compiler_options": opts} if opts else {}
 
 
-def any_traced(args, kwargs) -> bool:
-    """Whether a leaf of the call's arguments is a tracer (the call is inside a trace)."""
-    return any(map(is_traced, jax.tree.leaves((args, kwargs))))
-
-
 def lazy_jit(fun, options: dict, **jit_kw):
-    """A function of no arguments that returns ``(jitted, kwargs)``: ``jax.jit(fun,
-    **kwargs)``, ``kwargs`` being ``jit_kw`` with :func:`jit_kwargs` of ``options``; made on
-    its first call, not here. (The check of the options starts JAX's backend, which must
-    not happen when a module is imported: a multi-process sweep calls
-    ``jax.distributed.initialize`` first.)"""
+    """A function of no arguments that returns ``(jax.jit(fun, **jit_kw, **extra), extra)``,
+    ``extra`` being :func:`jit_kwargs` of ``options``; made on its first call, not here.
+    (The check of the options starts JAX's backend, which must not happen when a module is
+    imported: a multi-process sweep calls ``jax.distributed.initialize`` first.)"""
 
     @functools.lru_cache(maxsize=1)
     def make():
-        kw = {**jit_kw, **jit_kwargs(options)}
-        return jax.jit(fun, **kw), kw
+        extra = jit_kwargs(options)
+        return jax.jit(fun, **jit_kw, **extra), extra
 
     return make
 

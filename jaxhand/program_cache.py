@@ -43,9 +43,9 @@ import numpy as np
 from jax import export
 
 from .compile_cache import cache_dir, switched_off
-from .cpu_options import any_traced, lazy_jit, top_level_jit
+from .cpu_options import lazy_jit, top_level_jit
 from .files import write_bytes_atomic
-from .tracing import is_traced
+from .tracing import any_traced, is_traced
 
 try:  # to give back uncommitted outputs (see _uncommitted)
     from jax._src.array import ArrayImpl
@@ -229,7 +229,7 @@ def cached_jit(fun=None, *, static_argnames=(), cpu_options=None, **jit_kwargs):
     if cpu_options:
         eager = lazy_jit(fun, cpu_options, static_argnames=static, **jit_kwargs)
     else:
-        eager = lambda: (nested, jit_kwargs)  # noqa: E731
+        eager = lambda: (nested, {})  # noqa: E731
     sig = inspect.signature(fun)
     names = [n for n, p in sig.parameters.items() if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
     if len(names) != len(sig.parameters):  # *args / **kwargs: not bound by name
@@ -243,7 +243,7 @@ def cached_jit(fun=None, *, static_argnames=(), cpu_options=None, **jit_kwargs):
     @functools.wraps(fun)
     def call(*args, **kwargs):
         where = programs_dir()
-        jitted, kw = eager()
+        jitted, extra = eager()
         if where is None or len(args) > n_positional or not set(kwargs) <= set(names):
             return nested(*args, **kwargs) if any_traced(args, kwargs) else _plain(jitted, args, kwargs)
         given = {**defaults, **dict(zip(names, args)), **kwargs}
@@ -258,9 +258,8 @@ def cached_jit(fun=None, *, static_argnames=(), cpu_options=None, **jit_kwargs):
         runner = runners.get(key)
         if runner is None:
             avals = tuple(jax.ShapeDtypeStruct(x.shape, x.dtype) for x in leaves)
-            # the exported program's own jit takes the options, not the static names
-            opts = {k: v for k, v in kw.items() if k != "static_argnames"}
-            runner = runners[key] = _runner(fun, where, dyn_names, dict(statics), in_td, avals, opts)
+            runner = runners[key] = _runner(fun, where, dyn_names, dict(statics), in_td, avals,
+                                            {**jit_kwargs, **extra})
         if runner is False:
             return _plain(jitted, args, kwargs)
         return runner(leaves)

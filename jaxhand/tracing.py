@@ -17,7 +17,7 @@ import threading
 import jax
 from jax import monitoring
 
-__all__ = ["is_traced", "trace_count"]
+__all__ = ["is_traced", "any_traced", "trace_count"]
 
 _EVENT = "/jax/core/compile/jaxpr_trace_duration"
 _lock = threading.Lock()
@@ -27,6 +27,11 @@ _counts: collections.Counter | None = None
 def is_traced(x) -> bool:
     """Whether ``x`` is a JAX tracer (an abstract value inside a transformation)."""
     return isinstance(x, jax.core.Tracer)
+
+
+def any_traced(args, kwargs) -> bool:
+    """Whether a leaf of a call's arguments is a tracer (the call is inside a trace)."""
+    return any(map(is_traced, jax.tree.leaves((args, kwargs))))
 
 
 def _listen(event: str, duration: float, **kw):

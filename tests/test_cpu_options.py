@@ -10,9 +10,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxhand.cpu_options import FITTER_OPTIONS, any_traced, jit_kwargs, top_level_jit
+from jaxhand.cpu_options import FITTER_OPTIONS, jit_kwargs, top_level_jit
 from jaxhand import program_cache
 from jaxhand.program_cache import cached_jit
+from jaxhand.tracing import any_traced
 
 
 def _f(x, k):

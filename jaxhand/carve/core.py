@@ -115,16 +115,11 @@ fusion emitters here; min/max need no NaN propagation (every value is finite); 5
 vectors."""
 
 
-def _cpu_kwargs() -> dict:
-    """``jax.jit`` keyword arguments that give :data:`CPU_OPTIONS` where accepted (else none)."""
-    return jit_kwargs(CPU_OPTIONS)
-
-
 def jit_cpu(f):
     """``jax.jit(f)`` with :data:`CPU_OPTIONS` where the backend is the CPU and this jaxlib
     accepts them. The octree (through the program store, :func:`core_function`) and the
     dense reference both compile with them, so that the two round identically."""
-    return jax.jit(f, **_cpu_kwargs())
+    return jax.jit(f, **jit_kwargs(CPU_OPTIONS))
 
 
 def _carve_arrays(sat, K, dist, R, t, origin, pads, *, size, level, capacity, H, W, head, distorted, batched):
@@ -142,12 +137,11 @@ def _carve_arrays(sat, K, dist, R, t, origin, pads, *, size, level, capacity, H,
 _carve_arrays.__name__ = carve_core.__name__  # JAX's trace events (trace_count) name the core
 
 
-@functools.lru_cache(maxsize=1)
-def _stored_core():
-    """:func:`_carve_arrays` jitted with :data:`CPU_OPTIONS` (where accepted) and kept in the
-    program store, so that a second process loads the traced carve instead of tracing it."""
-    return cached_jit(_carve_arrays, static_argnames=("size", "level", "capacity", "H", "W", "head", "distorted",
-                                                      "batched"), **_cpu_kwargs())
+#: :func:`_carve_arrays` jitted with :data:`CPU_OPTIONS` (where accepted, chosen on first
+#: use) and kept in the program store, so that a second process loads the traced carve
+#: instead of tracing it.
+_stored_core = cached_jit(_carve_arrays, static_argnames=("size", "level", "capacity", "H", "W", "head", "distorted",
+                                                          "batched"), cpu_options=CPU_OPTIONS)
 
 
 @functools.lru_cache(maxsize=64)
@@ -156,7 +150,7 @@ def core_function(size, level, capacity, H, W, batched, distorted):
     R, t, origin, pads) -> (VoxelModel, ngray)``; ``batched`` maps it over a leading frame
     axis of the tables (cameras and workspace shared; the model's origin is repeated per
     frame, as ``vmap`` gives it)."""
-    f = _stored_core()
+    f = _stored_core
     capacity = tuple(int(c) for c in capacity)
 
     def run(sat, K, dist, R, t, origin, pads):
