@@ -1,8 +1,8 @@
 """XLA CPU options per program family (jaxhand.cpu_options): given where the CPU backend
-accepts them, left out where it does not or where the user turns them off; a function compiled with them eagerly is also
-callable inside another program (inlined plainly, as JAX allows compiler options on a
-top-level jit only), with the same values; so is a stored program (cached_jit), which is
-kept in the store with its options."""
+accepts them, left out where it does not or where the user turns them off; a function
+compiled with them eagerly is also callable inside another program (inlined plainly, as JAX
+allows compiler options on a top-level jit only), with the same values; so is a stored
+program (cached_jit), which is kept in the store with its options."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxhand.cpu_options import FITTER_OPTIONS, jit_kwargs, top_level_jit
 from jaxhand import program_cache
+from jaxhand.cpu_options import FITTER_OPTIONS, jit_kwargs, top_level_jit
 from jaxhand.program_cache import cached_jit
 from jaxhand.tracing import any_traced
 
