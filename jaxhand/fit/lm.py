@@ -139,18 +139,27 @@ def digit_costs(model, field, hp, cover, settings: LMSettings):
     return (c_out + (rc * rc) @ onehot)[:, _DIGIT_PARTS]
 
 
+def _fractions(c) -> tuple[float, float]:
+    """A curl entry (a number, or ``(a, b)``) as its (proximal, distal) fractions."""
+    return (float(c), float(c)) if isinstance(c, (int, float)) else (float(c[0]), float(c[1]))
+
+
+def _curl(model, pose0, ab):
+    """:func:`curl_start` with the fractions ``ab`` (2,) an array (traced or not)."""
+    out = pose0
+    for dofs, frac in ((PROXIMAL_FLEX, ab[0]), (DISTAL_FLEX, ab[1])):
+        flex = jnp.asarray(dofs)
+        hi = model.upper[flex]
+        moved = jnp.clip(pose0[flex] + frac * hi, model.lower[flex], hi)
+        out = out.at[flex].set(jnp.where(frac != 0, moved, pose0[flex]))  # a zero fraction leaves them
+    return out
+
+
 def curl_start(model, pose0, c):
     """``pose0`` with every flexion DOF moved a fraction ``c`` of its upper limit (a
     number), or ``c = (a, b)``: the proximal flexions (finger MP, thumb CM abduction and
     MP) by ``a`` and the distal ones (PIP, DIP, thumb IP) by ``b``."""
-    a, b = (c, c) if isinstance(c, (int, float)) else (float(c[0]), float(c[1]))
-    out = pose0
-    for dofs, frac in ((PROXIMAL_FLEX, a), (DISTAL_FLEX, b)):
-        if frac:
-            flex = jnp.asarray(dofs)
-            hi = model.upper[flex]
-            out = out.at[flex].set(jnp.clip(pose0[flex] + frac * hi, model.lower[flex], hi))
-    return out
+    return _curl(model, pose0, jnp.asarray(_fractions(c), jnp.float32))
 
 
 def solve_length(settings: LMSettings) -> int:
@@ -159,21 +168,30 @@ def solve_length(settings: LMSettings) -> int:
     return max(settings.max_steps, settings.start_steps, settings.refine_steps, settings.refine_polish)
 
 
-@cached_jit(static_argnames=("curls",), cpu_options=FITTER_OPTIONS)
-def _curl_starts(model, center, curls):
-    return tuple(curl_start(model, center, c) for c in curls)
+def _fraction_table(curls, width: int) -> jnp.ndarray:
+    """The curls' fractions (width, 2), padded to ``width`` rows by repeating the last one
+    (a repeated hypothesis changes no pick: ties go to the first)."""
+    fr = [_fractions(c) for c in curls]
+    return jnp.asarray(fr + [fr[-1]] * (width - len(fr)), jnp.float32)
 
 
-def _solve_starts(model, field, starts, prior, cover, settings, length, cap):
-    """Every start of the tuple ``starts`` solved for at most ``cap`` steps. Traced (inside
-    ``lm_core``'s callers' ``jit`` / ``vmap``): one batched solve, stacked outputs; called
-    eagerly: one call of :func:`solve_jit` each, a list of outputs (on the CPU the starts one
-    by one are faster than a batch, where a finished start keeps computing until the last
-    one ends, and they share the polish's compiled program)."""
-    if is_traced(starts[0]):
-        return jax.vmap(lambda s0: solve_jit(model, field, s0, prior, cover, settings, length, cap))(
-            jnp.stack(starts))
-    return [solve_jit(model, field, s0, prior, cover, settings, length, cap) for s0 in starts]
+@cached_jit(cpu_options=FITTER_OPTIONS)
+def _curl_starts(model, center, fractions):
+    """``center`` curled by each row of ``fractions`` (K, 2): the starts (K, 31)."""
+    return jax.vmap(lambda ab: _curl(model, center, ab))(fractions)
+
+
+def _solve_starts(model, field, starts, n, prior, cover, settings, length, cap):
+    """The first ``n`` of the ``starts`` (K, 31) solved for at most ``cap`` steps. Traced
+    (inside ``lm_core``'s callers' ``jit`` / ``vmap``): one batched solve of all K, stacked
+    outputs; called eagerly: one call of :func:`solve_jit` each, a list of K outputs, the
+    last one repeated after the n-th (on the CPU the starts one by one are faster than a
+    batch, where a finished start keeps computing until the last one ends, and they share
+    the polish's compiled program)."""
+    if is_traced(starts):
+        return jax.vmap(lambda s0: solve_jit(model, field, s0, prior, cover, settings, length, cap))(starts)
+    outs = [solve_jit(model, field, starts[i], prior, cover, settings, length, cap) for i in range(n)]
+    return outs + [outs[-1]] * (int(starts.shape[0]) - n)
 
 
 @cached_jit(static_argnames=("settings", "rows"), cpu_options=FITTER_OPTIONS)
@@ -194,19 +212,47 @@ def _pick(model, field, outs, cover, settings, rows):
     return combined, htp[best_total, :rows], htc[best_total, :rows], hit[best_total]
 
 
-def hypotheses_round(model, field, center, prior, cover, settings, curls, hsteps, polish_steps):
+def hypotheses_round(model, field, center, prior, cover, settings, curls, hsteps, polish_steps, width=None):
     """Every digit curled by each entry of ``curls`` from ``center`` (see
     :func:`curl_start`), each solved for ``hsteps``; per digit the hypothesis that
     explains that digit's data best; the combination polished for ``polish_steps``.
     Returns ``(pose, segments, iterations, done)``, ``segments`` the trace's pieces
     ``[(trace_pose, trace_cost, rows), ...]`` (the best hypothesis's rows, then the
-    polish's). Every solve is :func:`solve_jit` with the cap :func:`solve_length`."""
+    polish's). Every solve is :func:`solve_jit` with the cap :func:`solve_length`;
+    ``width`` (at least ``len(curls)``) pads the hypotheses' table, so that rounds of
+    different sizes share the curl and pick programs."""
     length = solve_length(settings)
-    starts = _curl_starts(model, center, tuple(curls))
-    outs = _solve_starts(model, field, starts, prior, cover, settings, length, hsteps)
+    starts = _curl_starts(model, center, _fraction_table(curls, width or len(curls)))
+    outs = _solve_starts(model, field, starts, len(curls), prior, cover, settings, length, hsteps)
     combined, tp1, tc1, it1 = _pick(model, field, outs, cover, settings, hsteps + 1)
     pose, tp2, tc2, it2, done = solve_jit(model, field, combined, prior, cover, settings, length, polish_steps)
     return pose, [(tp1, tc1, hsteps + 1), (tp2, tc2, polish_steps + 1)], [it1, it2], done
+
+
+def _rounds_scanned(model, field, pose0, cover, settings, rounds, width):
+    """The hypothesis ``rounds`` (``[(curls, hsteps, polish_steps), ...]``, each from the
+    last one's pose) as one ``lax.scan`` when traced: a single hypotheses solve and a
+    single polish in the program, whatever the number of rounds, every round's table
+    padded to ``width``; the caps are traced. What :func:`hypotheses_round` one after the
+    other returns."""
+    length = solve_length(settings)
+    table = jnp.stack([_fraction_table(c, width) for c, _, _ in rounds])  # (R, width, 2)
+    caps = jnp.asarray([(h, p) for _, h, p in rounds])  # (R, 2)
+
+    def body(center, x):
+        fr, cap = x
+        starts = _curl_starts(model, center, fr)
+        outs = _solve_starts(model, field, starts, width, pose0, cover, settings, length, cap[0])
+        combined, tp1, tc1, it1 = _pick(model, field, outs, cover, settings, length + 1)
+        pose, tp2, tc2, it2, done = solve_jit(model, field, combined, pose0, cover, settings, length, cap[1])
+        return pose, (tp1, tc1, it1, tp2, tc2, it2, done)
+
+    pose, (tp1, tc1, it1, tp2, tc2, it2, done) = jax.lax.scan(body, pose0, (table, caps))
+    segments, its = [], []
+    for r, (_, h, p) in enumerate(rounds):
+        segments += [(tp1[r], tc1[r], h + 1), (tp2[r], tc2[r], p + 1)]
+        its += [it1[r], it2[r]]
+    return pose, segments, its, done[-1]
 
 
 @cached_jit(static_argnames=("rows",), cpu_options=FITTER_OPTIONS)
@@ -227,22 +273,27 @@ def lm_core(model, field, pose0, cover, settings: LMSettings):
     one solve among them for every round; traced, it traces into the caller's program."""
     curls = tuple(settings.starts) if settings.objective == "full" else (0.0,)
     length = solve_length(settings)
+    # Hypotheses: every digit curled by each fraction; then per digit the hypothesis that
+    # explains that digit's data best, and a polish. The second round (``refine``) repeats
+    # it around the result: digits that settled in a wrong valley (bent at the wrong joint,
+    # curled too far) get nearby alternatives.
+    rounds = [(curls, settings.start_steps, settings.max_steps)] if len(curls) > 1 else []
+    if settings.objective == "full" and settings.refine:
+        rounds.append((((0.0, 0.0),) + tuple(settings.refine), settings.refine_steps, settings.refine_polish))
+    width = max((len(c) for c, _, _ in rounds), default=0)
+    segments, its = [], []
     if len(curls) == 1:
-        start, = _curl_starts(model, pose0, curls)
+        start = _curl_starts(model, pose0, _fraction_table(curls, 1))[0]
         pose, tp, tc, it, done = solve_jit(model, field, start, pose0, cover, settings, length, settings.max_steps)
         segments, its = [(tp, tc, settings.max_steps + 1)], [it]
+    if len(rounds) > 1 and is_traced(pose0):
+        pose, seg, it, done = _rounds_scanned(model, field, pose0, cover, settings, rounds, width)
+        segments, its = segments + seg, its + it
     else:
-        # Hypotheses: every digit curled by each fraction; then per digit the hypothesis
-        # that explains that digit's data best, and a polish.
-        pose, segments, its, done = hypotheses_round(model, field, pose0, pose0, cover, settings, curls,
-                                                     settings.start_steps, settings.max_steps)
-    if settings.objective == "full" and settings.refine:
-        # A second round around the result: digits that settled in a wrong valley (bent at
-        # the wrong joint, curled too far) get nearby alternatives.
-        pose, seg2, its2, done = hypotheses_round(
-            model, field, pose, pose0, cover, settings, ((0.0, 0.0),) + tuple(settings.refine),
-            settings.refine_steps, settings.refine_polish)
-        segments, its = segments + seg2, its + its2
+        for c, hsteps, polish in rounds:
+            pose, seg, it, done = hypotheses_round(model, field, pose if segments else pose0, pose0, cover, settings,
+                                                   c, hsteps, polish, width)
+            segments, its = segments + seg, its + it
     tp, tc, tr, it, ok = _finish(model, field, pose, [(t, c) for t, c, _ in segments], its,
                                  tuple(r for _, _, r in segments))
     return pose, tp, tc, tr, it, done, ok
