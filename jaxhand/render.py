@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .camera import Camera, project
+from .cpu_options import top_level_jit
 from .errors import JaxhandError
 from .hand import HandModel, skin
 from .hand.forearm import forearm_mesh, posed_forearm
@@ -29,7 +30,7 @@ __all__ = ["project_mesh", "rasterize", "scene_mesh", "forearm_stub", "posed_ver
            "render_color", "render_mesh_silhouettes", "render_mesh_color", "BLUE_RGB", "SKIN_RGB"]
 
 
-@jax.jit
+@top_level_jit
 def _project_all(cams_K, cams_d, cams_R, cams_t, verts):
     def one(K, d, R, t):
         return project(Camera(K, d, R, t), verts)
@@ -104,7 +105,7 @@ def rasterize(uv: np.ndarray, faces: np.ndarray, width: int, height: int, *, cul
     return mask
 
 
-_skin_jit = jax.jit(skin)
+_skin_jit = top_level_jit(skin)
 
 
 def posed_vertices(model: HandModel, pose) -> np.ndarray:

@@ -30,6 +30,7 @@ from ..capture import read_capture
 from ..config import load_config
 from ..errors import JaxhandError
 from ..files import writable_folder, write_json_atomic
+from ..cpu_options import FITTER_OPTIONS
 from ..program_cache import cached_jit
 from ..hand import DOF_NAMES, TIP_NAMES, default_hand, export_mesh, fingertips, joint_positions, mirror_hand
 from ..hand.profile import load_profile, save_profile
@@ -412,7 +413,7 @@ def _run_calibrate(args, job: _Job) -> int:
     return 0
 
 
-@cached_jit
+@cached_jit(cpu_options=FITTER_OPTIONS)
 def _tips_and_joints(model, pose):
     """Fingertips (5, 3) and joint centres (B, 3) mm of one pose: one compiled program."""
     return fingertips(model, pose), joint_positions(model, pose)

@@ -27,6 +27,7 @@ from ..carve.consistency import view_consistency
 from ..errors import FitError
 from ..field import build_field
 from ..hand import HandModel, default_hand, mirror_hand, skin
+from ..cpu_options import FITTER_OPTIONS
 from ..program_cache import cached_jit
 from .coverage import make_coverage
 from .init import locate
@@ -41,7 +42,7 @@ __all__ = ["FitSettings", "fit_frame", "hands_for", "check_drop_views", "carve_a
            "elapsed_ms"]
 
 
-@cached_jit
+@cached_jit(cpu_options=FITTER_OPTIONS)
 def hand_centre(model, pose):
     """Mean of the posed hand's vertices (3,) (mm): where the field's crop is centred."""
     return jnp.mean(skin(model, pose), axis=0)

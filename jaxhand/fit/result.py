@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..hand import DOF_NAMES, N_DOF, fingertips
+from ..cpu_options import FITTER_OPTIONS
 from ..program_cache import cached_jit
 from ..hand.skeleton import LENGTH_DOFS
 from .pose import FINGER_SLICE
@@ -117,7 +118,7 @@ class BatchFitResult(_Traced):
         return [self.result(i) for i in range(len(self))]
 
 
-@cached_jit
+@cached_jit(cpu_options=FITTER_OPTIONS)
 def batch_fingertips(model, poses):
     """Fingertips ``(N, 5, 3)`` mm of ``poses (N, 31)``: one compiled program (kept on disk,
     :mod:`jaxhand.program_cache`) instead of the forward kinematics op by op."""

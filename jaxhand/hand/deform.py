@@ -20,10 +20,10 @@ The profiles and their files are :mod:`jaxhand.hand.profile`'s.
 from __future__ import annotations
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..cpu_options import top_level_jit
 from ..geometry import rotvec_to_matrix
 from .model import HandModel
 from .skeleton import FINGERS
@@ -157,7 +157,7 @@ def _shear_rows(template: HandModel) -> tuple[jnp.ndarray, tuple]:
     return jnp.stack([v / jnp.sum(v * v) if c >= 0 else z for v, c in zip(d, child)]), tuple(child)
 
 
-@jax.jit
+@top_level_jit
 def reshape(template: HandModel, params: ShapeParams) -> HandModel:
     """The template deformed to the shape ``params`` (see the module docstring): new rest
     vertices, joint centres, thumb axes and fingertip offsets; weights, limits, faces and

@@ -11,13 +11,13 @@ from __future__ import annotations
 
 import json
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pyarrow as pa
 
 from ..fit import FINGER_DOFS, pose_errors
-from ..hand import DOF_NAMES, N_DOF, fingertips
+from ..fit.result import batch_fingertips
+from ..hand import DOF_NAMES, N_DOF
 from ..hand.skeleton import LENGTH_DOFS
 from .config import SweepConfig, view_cameras
 from .grid import RowKey, row_id, row_index
@@ -106,9 +106,6 @@ def pose_degrees_mm(pose) -> list[float]:
     return p.astype(np.float32).tolist()
 
 
-_tips = jax.jit(jax.vmap(fingertips, in_axes=(None, 0)))
-
-
 def _errors(poses, truth, model) -> dict:
     """:func:`jaxhand.fit.pose_errors` of poses (T, 31) against one truth (31,), the
     fingertips of all T in one jitted call."""
@@ -117,7 +114,7 @@ def _errors(poses, truth, model) -> dict:
     Q = np.concatenate([P, truth[None]])
     n = -(-len(Q) // 64) * 64  # padded: one compiled program for every trace length up to 63
     Q = np.concatenate([Q, np.repeat(Q[-1:], n - len(Q), 0)])
-    tips = np.asarray(_tips(model, jnp.asarray(Q, jnp.float32)), np.float64)
+    tips = np.asarray(batch_fingertips(model, jnp.asarray(Q, jnp.float32)), np.float64)
     e["tip_mm"] = np.linalg.norm(tips[:len(P)] - tips[len(P)], axis=-1).mean(-1)
     return e
 

@@ -157,14 +157,13 @@ class FrameFields:
         return jax.tree.map(lambda x: x[ix], self.batched)
 
 
-_centre = jax.jit(hand_centre)
 _field_batch = jax.jit(jax.vmap(lambda vm, c: build_field(vm, center=c)))
 
 
 def hand_centres(model, poses) -> list:
     """The crop centres (3,) (mm) ``fit_frame`` uses for start poses
     (:func:`jaxhand.fit.hand_centre`: the mean vertex), one per pose."""
-    return [_centre(model, jnp.asarray(p, jnp.float32)) for p in poses]
+    return [hand_centre(model, jnp.asarray(p, jnp.float32)) for p in poses]
 
 
 class CarvedFrames(NamedTuple):
