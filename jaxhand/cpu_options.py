@@ -1,7 +1,8 @@
 """XLA compile options for jaxhand's programs on the CPU, where this jaxlib accepts them.
 
 What it holds: :data:`FITTER_OPTIONS` (the fitters' programs: the LM solve and its rounds,
-the start hypotheses, the literal fit, the batched cores), :func:`jit_kwargs`, the
+the start hypotheses, the literal fit, the batched cores; and the small ones around them:
+the skinning for rendering, the crop centre, fingertips, a profile's reshape), :func:`jit_kwargs`, the
 ``jax.jit`` keyword arguments that give a set of options on the CPU backend and nothing
 elsewhere, or where this jaxlib refuses them (checked once per set on a tiny program), and
 :func:`lazy_jit` (such a ``jit`` made on first use) and

@@ -9,7 +9,10 @@ compiled loop, and one compiled solve (:func:`solve_jit`) serves every round of 
 With several start hypotheses (``LMSettings.starts``) every digit is curled by each
 fraction (:func:`curl_start`), each is solved, each digit keeps the hypothesis that
 explains its own data best (:func:`digit_costs`), and the combination is polished; an
-optional second round (``refine``) repeats this around the result.
+optional second round (``refine``) repeats this around the result. The rounds share one
+curl and one pick program (the smaller round's table padded); traced (``fit_batch``'s
+``vmap``), they are one ``lax.scan`` (:func:`_rounds_scanned`), so the batched program holds
+one hypotheses solve and one polish.
 
 What it holds: :func:`solve` (and :func:`solve_jit`, :func:`solve_length`),
 :func:`curl_start`, :func:`digit_costs`, :func:`hypotheses_round`, :func:`lm_core` and
