@@ -41,6 +41,7 @@ import numpy as np
 
 from .carve import BLACK, GRAY, VoxelModel, CHILD_BITS as _CHILD_BITS, unpack_codes as _unpack
 from .errors import CarveError
+from .program_cache import cached_jit
 from .tracing import is_traced
 
 __all__ = ["Field", "build_field", "field_distance", "field_inside", "field_direction", "field_sample",
@@ -222,7 +223,17 @@ def _field_any(vm, center=None, **kw):
     return core(vm, center)
 
 
-_field_jit = jax.jit(_field_any, static_argnames=("F", "C", "Wo", "Wi", "max_dist", "max_inside"))
+def _field_arrays(vm, center, F, C, Wo, Wi, max_dist, max_inside):
+    """:func:`_field_any`'s field as its arrays (the program store keeps tuples of arrays;
+    the static fields come back from the arguments)."""
+    f = _field_any(vm, center, F=F, C=C, Wo=Wo, Wi=Wi, max_dist=max_dist, max_inside=max_inside)
+    return f.sdf, f.occ, f.origin, f.centroid, f.truncated, f.empty
+
+
+#: The eager field build, kept in the program store (:mod:`jaxhand.program_cache`): a second
+#: process skips its tracing and lowering (~0.45 s of the README command's second run).
+#: XLA's default options (the classic emitters ran it ~2x slower).
+_field_stored = cached_jit(_field_arrays, static_argnames=("F", "C", "Wo", "Wi", "max_dist", "max_inside"))
 
 
 def build_field(vm: VoxelModel, *, level: int | None = None, crop: int | None = None,
@@ -270,7 +281,8 @@ def build_field(vm: VoxelModel, *, level: int | None = None, crop: int | None = 
             raise CarveError(f"build_field: center must be a finite (3,) point in mm, got {center}")
     if is_traced(vm.origin):
         return _field_any(vm, center, **kw)
-    field = _field_jit(vm, center, **kw)
+    field = Field(*_field_stored(vm, center, **kw), cell=float(cell), max_dist=float(max_dist),
+                  max_inside=float(max_inside))
     if center is None and np.any(np.asarray(field.truncated)):
         warnings.warn(f"build_field: the voxel model with a {max_dist:g} mm margin does not fit the "
                       f"{C} x {cell:g} mm = {C * cell:g} mm crop; distances near the crop border are "

@@ -169,10 +169,14 @@ def test_build_inside_jit_and_sampling_in_jit(model7, field7):
     d, sdf = f(vm, pts)
     np.testing.assert_allclose(np.asarray(sdf), np.asarray(field7.sdf))
     np.testing.assert_allclose(np.asarray(d), np.asarray(Fd.field_distance(field7, pts)))
-    # the eager path compiles once per configuration
-    n = Fd._field_jit._cache_size()
+    # the eager path traces (and compiles) once per configuration
+    from jaxhand.tracing import trace_count
     Fd.build_field(vm)
-    assert Fd._field_jit._cache_size() == n
+    n = trace_count("_field_arrays")
+    again = Fd.build_field(vm)
+    assert trace_count("_field_arrays") == n
+    np.testing.assert_array_equal(np.asarray(again.sdf), np.asarray(field7.sdf))
+    assert (again.cell, again.max_dist, again.max_inside) == (field7.cell, field7.max_dist, field7.max_inside)
 
 
 def test_batched_and_level8_and_truncated():
