@@ -161,8 +161,12 @@ def _curl(model, pose0, ab):
 def curl_start(model, pose0, c):
     """``pose0`` with every flexion DOF moved a fraction ``c`` of its upper limit (a
     number), or ``c = (a, b)``: the proximal flexions (finger MP, thumb CM abduction and
-    MP) by ``a`` and the distal ones (PIP, DIP, thumb IP) by ``b``."""
-    return _curl(model, pose0, jnp.asarray(_fractions(c), jnp.float32))
+    MP) by ``a`` and the distal ones (PIP, DIP, thumb IP) by ``b``. A zero curl is
+    ``pose0`` itself; any other is :func:`_curl_starts`' one compiled program (called eagerly,
+    e.g. for each of a frame's start hypotheses, not a dozen one-by-one operations)."""
+    if _fractions(c) == (0.0, 0.0):
+        return pose0
+    return _curl_starts(model, pose0, _fraction_table((c,), 1))[0]
 
 
 def solve_length(settings: LMSettings) -> int:
@@ -286,7 +290,7 @@ def lm_core(model, field, pose0, cover, settings: LMSettings):
     width = max((len(c) for c, _, _ in rounds), default=0)
     segments, its = [], []
     if len(curls) == 1:
-        start = _curl_starts(model, pose0, _fraction_table(curls, 1))[0]
+        start = curl_start(model, pose0, curls[0])
         pose, tp, tc, it, done = solve_jit(model, field, start, pose0, cover, settings, length, settings.max_steps)
         segments, its = [(tp, tc, settings.max_steps + 1)], [it]
     if len(rounds) > 1 and is_traced(pose0):
