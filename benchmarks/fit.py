@@ -157,7 +157,7 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--n", type=int, default=50, help="random poses")
     ap.add_argument("--levels", default="7,8")
-    ap.add_argument("--peer-n", type=int, default=5)
+    ap.add_argument("--peer-n", type=int, default=5, help="poses of the scipy comparison (0: skip it)")
     ap.add_argument("--peer-steps", type=int, default=30, help="optimistix's step cap in the scipy comparison")
     ap.add_argument("--forearm-n", type=int, default=10, help="random poses whose silhouettes hold a forearm")
     ap.add_argument("--search-n", type=int, default=12,
@@ -176,7 +176,8 @@ def main():
             model, cams, levels[0], a.search_n, title=", smaller searches than the default",
             presets={"lm": FitSettings(level=levels[0]),
                      **{k: FitSettings(level=levels[0], lm=v) for k, v in SEARCHES.items()}})
-    out["scipy_peer"] = scipy_peer(model, cams, levels[0], a.peer_n, steps=a.peer_steps)
+    if a.peer_n:
+        out["scipy_peer"] = scipy_peer(model, cams, levels[0], a.peer_n, steps=a.peer_steps)
     if a.out:
         write_json_atomic(a.out, json.loads(json.dumps(out, default=float)))
 

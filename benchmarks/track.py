@@ -151,8 +151,8 @@ def main(argv=None):
     cols = {n: r["warm_times"] for n, r in runs.items()}
     cols["cold"] = cold_t
     _table(cols)
-    print(f"  (with the carving thread, carve + field of the next frame overlap this frame's fit: "
-          f"the frame rate is above 1000 / total)")
+    print("  (with the carving thread, carve + field of the next frame overlap this frame's fit: "
+          "the frame rate is above 1000 / total)")
     if args.json:
         doc = {"n": args.n, "level": args.level, "views": len(cams), "compile_s": compile_s,
                "tracking": {k: {"fps": r["fps"], "n_reinit": r["n_reinit"], "err_mean_deg": float(r["err"].mean()),

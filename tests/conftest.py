@@ -11,7 +11,6 @@ os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 _CACHE = Path(__file__).resolve().parent.parent / ".jax_cache"
 os.environ.setdefault("JAXHAND_CACHE_DIR", str(_CACHE))
 
-import numpy as np
 import pytest
 
 

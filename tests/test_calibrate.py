@@ -9,7 +9,6 @@ distortion, 16 board poses (9x6 corners, 25 mm squares), images supersampled 3x3
   0.5 px, RMS reprojection error below 0.5 px.
 """
 
-import json
 import subprocess
 import sys
 

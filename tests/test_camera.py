@@ -49,8 +49,6 @@ def test_rigs_look_at_centre():
 
 
 def test_front_camera_sees_palm(hand):
-    from jaxhand.hand import fingertips
-    from jaxhand.sim import base_pose
     front = rig("3view")[0]
     # palm normal points toward the front camera: palm (-z hand) is toward -Y world
     R = np.asarray(front.R)

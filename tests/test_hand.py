@@ -66,6 +66,56 @@ def test_bone_lengths_preserved(hand):
         assert np.allclose(np.einsum("bij,bkj->bik", R, R), np.eye(3), atol=1e-5)
 
 
+def _walk_per_bone(hand, pose):
+    """An independent reference of the kinematics: a float64 NumPy walk of the bone tree one
+    bone and one DOF at a time, with explicit axis rotations. Returns world rotations
+    (B, 3, 3), origins (B, 3) and every angle DOF's world axis (31, 3) (the axis before the
+    DOF's own turn, as the literal torque uses it)."""
+    from jaxhand.geometry import rotvec_to_matrix
+
+    def turn(ax, a):
+        c, s = np.cos(a), np.sin(a)
+        j, k = (ax + 1) % 3, (ax + 2) % 3
+        R = np.eye(3)
+        R[j, j], R[j, k], R[k, j], R[k, k] = c, -s, s, c
+        return R
+
+    F, O = np.asarray(hand.bone_frame, np.float64), np.asarray(hand.bone_origin, np.float64)
+    M = np.diag(np.asarray(hand.mirror, np.float64))
+    A = np.asarray(rotvec_to_matrix(jnp.asarray(pose[3:6])), np.float64) @ M
+    rots, orgs, axes = [], [], np.zeros((31, 3))
+    for b, par in enumerate(hand.parents):
+        R = F[b] if par < 0 else rots[par] @ F[par].T @ F[b]
+        o = O[b] if par < 0 else orgs[par] + rots[par] @ F[par].T @ (O[b] - O[par])
+        for d, ax, sg in hand.bone_dofs[b]:
+            axes[d] = np.linalg.det(M) * sg * (A @ R)[:, ax]
+            R = R @ turn(ax, sg * pose[d])
+        rots.append(R)
+        orgs.append(o)
+    return np.einsum("ij,bjk->bik", A, np.stack(rots)), np.stack(orgs) @ A.T + pose[:3], axes
+
+
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_kinematics_match_a_per_bone_walk(side):
+    """The per-depth batched walk of ``forward_kinematics`` and the axes of ``dof_frames``
+    against the one-bone-at-a-time reference, at random poses with every DOF turned (a
+    two-DOF joint's first axis is then not a column of its bone's posed frame)."""
+    hand = default_hand(side)
+    rng = np.random.default_rng(3)
+    for _ in range(4):
+        p = _rand_pose(rng, hand)
+        k = forward_kinematics(hand, jnp.asarray(p))
+        R, o, a = _walk_per_bone(hand, p.astype(np.float64))
+        np.testing.assert_allclose(np.asarray(k.rot), R, atol=2e-5)
+        np.testing.assert_allclose(np.asarray(k.origin), o, atol=2e-3)
+        oo, aa = (np.asarray(x) for x in dof_frames(hand, jnp.asarray(p)))
+        np.testing.assert_allclose(aa[6:], a[6:], atol=2e-5)
+        bone_of = {d: b for b, dofs in enumerate(hand.bone_dofs) for d, _, _ in dofs}
+        np.testing.assert_allclose(oo[6:], o[[bone_of[d] for d in range(6, 31)]], atol=2e-3)
+        np.testing.assert_allclose(aa[:6], np.concatenate([np.eye(3)] * 2))
+        np.testing.assert_allclose(oo[:6], np.broadcast_to(p[:3], (6, 3)), atol=1e-5)
+
+
 @pytest.mark.parametrize("finger", FINGERS)
 @pytest.mark.parametrize("joint", ["mp_flex", "pip_flex", "dip_flex"])
 def test_flexion_toward_palm(hand, finger, joint):

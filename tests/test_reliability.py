@@ -4,7 +4,6 @@ view that disagrees with the others, units mistakes, messages in the user's lang
 
 from __future__ import annotations
 
-import json
 import warnings
 
 import numpy as np

@@ -172,22 +172,6 @@ def default_hand(side: str = "right", scale: float = 1.0) -> HandModel:
 
 
 # ----------------------------------------------------------------------------------
-# rotations
-
-
-def _axis_rot(axis: int, ang):
-    c, s = jnp.cos(ang), jnp.sin(ang)
-    o, z = jnp.ones_like(ang), jnp.zeros_like(ang)
-    if axis == 0:
-        rows = [[o, z, z], [z, c, -s], [z, s, c]]
-    elif axis == 1:
-        rows = [[c, z, s], [z, o, z], [-s, z, c]]
-    else:
-        rows = [[c, -s, z], [s, c, z], [z, z, o]]
-    return jnp.stack([jnp.stack(r, -1) for r in rows], -2)
-
-
-# ----------------------------------------------------------------------------------
 # kinematics
 
 
@@ -202,36 +186,123 @@ class Kinematics(eqx.Module):
     skin_t: jnp.ndarray
 
 
+@dataclasses.dataclass(frozen=True)
+class _Tree:
+    """The bone tree's static tables, in breadth-first order (``bfs``: bone of each slot;
+    ``back``: slot of each bone), for a kinematics walk that takes one batched step per
+    depth instead of one per bone and DOF. ``levels``: per depth ``(start, stop, parents)``,
+    its slice of the BFS order and its bones' parents' positions in the depth before
+    (``None`` where they are that depth's bones in order). Per bone and
+    DOF slot (``S`` slots, the most DOFs of a bone): the DOF's index and sign (0 for an
+    empty slot, an identity turn), its local axis's generator ``K`` and ``K²`` (zero for an
+    empty slot), and the DOFs' (bone, slot) in DOF order (``dof_ids``)."""
+
+    bfs: np.ndarray
+    back: np.ndarray
+    root: np.ndarray  # (B,) bool, BFS order
+    parent: np.ndarray  # (B,) parent's bone index (itself for a root), BFS order
+    levels: tuple
+    dof: np.ndarray  # (B, S) int, BFS order
+    sign: np.ndarray  # (B, S) float32
+    axis: np.ndarray  # (B, S) int
+    K: np.ndarray  # (B, S, 3, 3)
+    K2: np.ndarray
+    dof_ids: np.ndarray  # (D,) the angle DOFs the tree turns
+    dof_slot: np.ndarray  # (D, 2): each one's (BFS position, slot)
+
+
+@functools.lru_cache(maxsize=32)
+def _tree(parents: tuple, bone_dofs: tuple) -> _Tree:
+    B = len(parents)
+    depth = [0] * B
+    for b, p in enumerate(parents):
+        if p >= b:
+            raise ValueError("the bone tree must list every parent before its children")
+        depth[b] = 0 if p < 0 else depth[p] + 1
+    bfs = np.asarray(sorted(range(B), key=lambda b: (depth[b], b)), np.int32)
+    back = np.argsort(bfs).astype(np.int32)
+    levels, plo = [], 0
+    for d in range(max(depth) + 1):
+        idx = np.nonzero(np.asarray(depth)[bfs] == d)[0]
+        lo, hi = int(idx[0]), int(idx[-1]) + 1
+        pos = None
+        if d > 0:  # the parents' positions in the depth before
+            pos = back[np.asarray([parents[b] for b in bfs[lo:hi]])] - plo
+            if np.array_equal(pos, np.arange(len(pos))) and len(pos) == levels[-1][1] - levels[-1][0]:
+                pos = None  # the same order: no gather
+        levels.append((lo, hi, pos))
+        plo = lo
+    S = max(1, max(len(d) for d in bone_dofs))
+    dof, sign, axis = np.zeros((B, S), np.int32), np.zeros((B, S), np.float32), np.zeros((B, S), np.int32)
+    K, K2 = np.zeros((B, S, 3, 3), np.float32), np.zeros((B, S, 3, 3), np.float32)
+    ids, slots = [], []
+    for i, b in enumerate(bfs):
+        for s, (d, ax, sg) in enumerate(bone_dofs[b]):
+            g = np.zeros((3, 3), np.float32)
+            j, k = (ax + 1) % 3, (ax + 2) % 3
+            g[k, j], g[j, k] = 1.0, -1.0  # the generator of a turn about axis ``ax``
+            dof[i, s], sign[i, s], axis[i, s], K[i, s], K2[i, s] = d, sg, ax, g, g @ g
+            ids.append(d)
+            slots.append((i, s))
+    order = np.argsort(ids)
+    par = np.asarray([parents[b] if parents[b] >= 0 else b for b in bfs], np.int32)
+    return _Tree(bfs, back, np.asarray([parents[b] < 0 for b in bfs]), par, tuple(levels),
+                 dof, sign, axis, K, K2, np.asarray(ids, np.int32)[order], np.asarray(slots, np.int32)[order])
+
+
+def _mm(a, b):
+    """Batched matrix products (..., 3, 3)."""
+    return jnp.einsum("...ij,...jk->...ik", a, b)
+
+
+def _mv(a, v):
+    """Batched matrix-vector products (..., 3)."""
+    return jnp.sum(a * v[..., None, :], axis=-1)
+
+
+def _dof_turns(tree: _Tree, pose):
+    """Every bone's DOF-slot rotation (B, S, 3, 3), BFS order (identity in an empty slot)."""
+    th = pose[tree.dof] * tree.sign
+    s, c = jnp.sin(th)[..., None, None], jnp.cos(th)[..., None, None]
+    return jnp.eye(3, dtype=pose.dtype) + s * tree.K + (1.0 - c) * tree.K2
+
+
 def forward_kinematics(model: HandModel, pose) -> Kinematics:
-    """Walk the bone tree for ``pose`` (31,). Mirroring (left hand) is applied in the hand
-    frame before the wrist transform, so angle semantics are the same for both sides."""
+    """Walk the bone tree for ``pose`` (31,), one batched step per depth (the hand: 5).
+    Mirroring (left hand) is applied in the hand frame before the wrist transform, so angle
+    semantics are the same for both sides."""
     pose = jnp.asarray(pose)
     if pose.shape != (N_DOF,):
         raise ValueError(f"pose must have shape ({N_DOF},), got {pose.shape}")
+    tree = _tree(model.parents, model.bone_dofs)
+    R = _dof_turns(tree, pose)
+    L = R[:, 0]
+    for k in range(1, R.shape[1]):
+        L = _mm(L, R[:, k])
+    F, Ob = model.bone_frame[tree.bfs], model.bone_origin[tree.bfs]
+    Fp, Op = model.bone_frame[tree.parent], model.bone_origin[tree.parent]
+    FpT = jnp.swapaxes(Fp, -1, -2)
+    root = tree.root
+    rel_R = jnp.where(root[:, None, None], F, _mm(FpT, F))
+    rel_o = jnp.where(root[:, None], Ob, _mv(FpT, Ob - Op))
+    local = _mm(rel_R, L)
+    rots, origins = [], []
+    for lo, hi, pos in tree.levels:
+        if not rots:
+            rots.append(local[lo:hi])
+            origins.append(rel_o[lo:hi])
+            continue
+        Rp, op = rots[-1], origins[-1]
+        if pos is not None:
+            Rp, op = Rp[pos], op[pos]
+        rots.append(_mm(Rp, local[lo:hi]))
+        origins.append(op + _mv(Rp, rel_o[lo:hi]))
+    rot_h = jnp.concatenate(rots)[tree.back]  # hand frame (right-handed model), posed
+    org_h = jnp.concatenate(origins)[tree.back]
     Rw = rotvec_to_matrix(pose[3:6])
     tw = pose[0:3]
-    M = jnp.diag(model.mirror)
-    rots, origins = [], []
-    for b, par in enumerate(model.parents):
-        R0 = model.bone_frame[b]
-        if par < 0:
-            Rl = R0
-            o = model.bone_origin[b]
-            Rg, og = Rl, o
-        else:
-            Rp0 = model.bone_frame[par]
-            rel_R = Rp0.T @ R0
-            rel_o = Rp0.T @ (model.bone_origin[b] - model.bone_origin[par])
-            Rg = rots[par] @ rel_R
-            og = origins[par] + rots[par] @ rel_o
-        for d, ax, sg in model.bone_dofs[b]:
-            Rg = Rg @ _axis_rot(ax, sg * pose[d])
-        rots.append(Rg)
-        origins.append(og)
-    rot_h = jnp.stack(rots)  # hand frame (right-handed model), posed
-    org_h = jnp.stack(origins)
     # Mirror then wrist: world = Rw @ M @ x_hand + tw.
-    A = Rw @ M
+    A = Rw * model.mirror[None, :]
     rot_w = jnp.einsum("ij,bjk->bik", A, rot_h)
     org_w = org_h @ A.T + tw
     # Skinning transform: x_world = S_b (x_rest) with x_rest in the rest hand frame.
@@ -271,21 +342,42 @@ def skin_pose_jacobian(model: HandModel, pose, kin: Kinematics | None = None, ve
     their posed positions (R, 3)."""
     pose = jnp.asarray(pose)
     kin = forward_kinematics(model, pose) if kin is None else kin
+    tree = _tree(model.parents, model.bone_dofs)
+    # In the tree's breadth-first order: every row as carried by every bone, weighted.
     W, X = (model.weights, model.verts) if rows is None else (model.weights[rows], model.verts[rows])
     if verts is None:
         verts = blend_vertices(model, kin) if rows is None else blend_vertices(model, kin)[rows]
     v = verts
-    P = jnp.einsum("bij,vj->bvi", kin.skin_rot, X) + kin.skin_t[:, None]
-    WP = W.T[:, :, None] * P  # (B, V, 3)
-    Q = jnp.einsum("db,bvi->dvi", model.downstream, WP)  # (31, V, 3)
-    om = model.downstream @ W.T  # (31, V)
+    Wb = W.T[tree.bfs]  # (B, V)
+    P = jnp.einsum("bij,vj->bvi", kin.skin_rot[tree.bfs], X) + kin.skin_t[tree.bfs][:, None]
+    # A DOF turns its bone's subtree: its Q and ω are the subtree's sums, taken depth by
+    # depth from the tips (one add per depth, where a matrix of downstream flags over every
+    # DOF and bone took a product of 31 x B per row).
+    Q = _subtree_sums(tree, Wb[:, :, None] * P)  # (B, V, 3)
+    om = _subtree_sums(tree, Wb)  # (B, V)
     o, a = dof_frames(model, pose, kin)
-    J = jnp.cross(a[:, None, :], Q - om[:, :, None] * o[:, None, :])
+    i, ids = tree.dof_slot[:, 0], tree.dof_ids
+    Ja = jnp.cross(a[ids][:, None, :], Q[i] - om[i][:, :, None] * o[ids][:, None, :])
     nv = v.shape[0]
     Jt = jnp.broadcast_to(jnp.eye(3, dtype=v.dtype)[:, None, :], (3, nv, 3))
     w = so3_left_jacobian(pose[3:6]).T  # rows: world angular velocity per unit r_k
     Jr = jnp.cross(w[:, None, :], (v - pose[0:3])[None])
-    return J.at[0:3].set(Jt).at[3:6].set(Jr)
+    if np.array_equal(ids, np.arange(6, N_DOF)):
+        return jnp.concatenate([Jt, Jr, Ja])
+    return jnp.zeros((N_DOF, nv, 3), v.dtype).at[0:3].set(Jt).at[3:6].set(Jr).at[ids].set(Ja)
+
+
+def _subtree_sums(tree: _Tree, x):
+    """Per bone (BFS order) the sum of ``x`` (B, ...) over the bone and its descendants."""
+    sums, carry = [None] * len(tree.levels), None
+    for k in range(len(tree.levels) - 1, -1, -1):
+        lo, hi, pos = tree.levels[k]
+        s = x[lo:hi] if carry is None else x[lo:hi] + carry
+        sums[k] = s
+        if k:
+            plo, phi, _ = tree.levels[k - 1]
+            carry = s if pos is None else jnp.zeros((phi - plo,) + s.shape[1:], s.dtype).at[pos].add(s)
+    return jnp.concatenate(sums)
 
 
 def _is_zero(t):
@@ -339,31 +431,34 @@ def fingertips(model: HandModel, pose) -> jnp.ndarray:
 def dof_frames(model: HandModel, pose, kin: Kinematics | None = None):
     """World origin (31, 3) and unit axis (31, 3) of every angle DOF's rotation (rows of
     the wrist DOFs are the wrist origin and world x/y/z). Used by the literal torque.
-    ``kin``: the pose's :func:`forward_kinematics`, when the caller has it."""
+    ``kin``: the pose's :func:`forward_kinematics`, when the caller has it.
+
+    A DOF turns about its bone's local axis after the bone's earlier DOFs and before its
+    later ones, so its world axis is the bone's posed rotation applied to the axis carried
+    back through the later turns (a turn leaves its own axis in place)."""
     pose = jnp.asarray(pose)
-    M = jnp.diag(model.mirror)
     kin = forward_kinematics(model, pose) if kin is None else kin
-    orig = [jnp.zeros(3)] * N_DOF
-    axes = [jnp.zeros(3)] * N_DOF
-    for k in range(6):
-        orig[k] = pose[0:3]
-        axes[k] = jnp.eye(3)[k % 3]
-    # Recompute the pre-DOF rotation of each bone to get the axis of each DOF in turn.
-    for b, par in enumerate(model.parents):
-        dofs = model.bone_dofs[b]
-        if not dofs:
-            continue
-        # rot after all DOFs of bone b: kin.rot[b]; undo them from the last.
-        Rg = kin.rot[b]
-        for d, ax, sg in reversed(dofs):
-            Rg = Rg @ _axis_rot(ax, sg * pose[d]).T
-        # Now Rg is the bone's world frame before its own DOFs; apply them in order.
-        for d, ax, sg in dofs:
-            # The axis stays the same through its own rotation.
-            a = sg * Rg[:, ax]
-            # Mirroring flips handedness: the turn direction about a mirrored axis is
-            # reversed, so the axis that gives dv/dtheta = axis x (v - o) is det(M) * a.
-            axes[d] = a * jnp.linalg.det(M)
-            orig[d] = kin.origin[b]
-            Rg = Rg @ _axis_rot(ax, sg * pose[d])
-    return jnp.stack(orig), jnp.stack(axes)
+    tree = _tree(model.parents, model.bone_dofs)
+    R = _dof_turns(tree, pose)
+    rot = kin.rot[tree.bfs]
+    eye = np.eye(3, dtype=np.float32)
+    per_slot = []
+    for s in range(R.shape[1]):
+        u = jnp.asarray(eye[tree.axis[:, s]])
+        for k in range(R.shape[1] - 1, s, -1):
+            u = jnp.einsum("bji,bj->bi", R[:, k], u)
+        per_slot.append(_mv(rot, u))
+    i, s = tree.dof_slot[:, 0], tree.dof_slot[:, 1]
+    # Mirroring flips handedness: the turn direction about a mirrored axis is reversed, so
+    # the axis that gives dv/dtheta = axis x (v - o) is det(M) * a.
+    det = jnp.prod(model.mirror)
+    a = jnp.stack(per_slot, 1)[i, s] * (tree.sign[i, s] * det)[:, None]
+    o = kin.origin[tree.bfs[i]]
+    wrist_o = jnp.broadcast_to(pose[0:3], (6, 3))
+    wrist_a = jnp.asarray(np.concatenate([eye, eye]), pose.dtype)
+    ids = tree.dof_ids
+    if np.array_equal(ids, np.arange(6, N_DOF)):
+        return jnp.concatenate([wrist_o, o]), jnp.concatenate([wrist_a, a])
+    orig = jnp.zeros((N_DOF, 3), pose.dtype).at[:6].set(wrist_o).at[ids].set(o)
+    axes = jnp.zeros((N_DOF, 3), pose.dtype).at[:6].set(wrist_a).at[ids].set(a)
+    return orig, axes
