@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 from jaxhand import files
-from jaxhand.camera import cameras_to_dicts, rig
+from jaxhand.camera import WORKSPACE_CENTER, cameras_to_dicts, rig
 from jaxhand.capture import parse_cameras_doc, read_capture, write_capture
 from jaxhand.carve import carve, view_consistency
-from jaxhand.errors import CaptureError, JaxhandError, JaxhandWarning, SilhouetteError
+from jaxhand.errors import CaptureError, CarveError, JaxhandError, JaxhandWarning, SilhouetteError
 from jaxhand.fit import FitSettings, fit_frame
 from jaxhand.fit import __main__ as cli
 from jaxhand.hand import default_hand
@@ -125,6 +125,15 @@ def test_a_shifted_view_is_named_before_the_fit(cams, pinch):
     side = next(v for v in c.views if v.camera == "side")
     assert side.explained < 0.6 and all(v.explained > 0.6 for v in c.views if v.camera in ("front", "oblique"))
     assert "side" in c.to_dict()["disagreeing"]
+    # the count of every view's hull read from the fit's own level-7 carve: the same
+    # report as carving the views again at level 6
+    for m in (pinch, shifted):
+        vm7 = carve(m, cams, level=7, allow_empty=True)
+        assert vm7.n_occupied_at(6) == carve(m, cams, level=6, allow_empty=True).n_occupied
+        assert vm7.n_occupied_at(7) == vm7.n_occupied
+        assert view_consistency(m, cams, full=vm7) == view_consistency(m, cams)
+    with pytest.raises(CarveError, match="same workspace"):
+        view_consistency(pinch, cams, full=carve(pinch, cams, level=7, center=np.add(WORKSPACE_CENTER, (5.0, 0, 0))))
 
 
 def test_a_view_from_another_frame_is_flagged_and_can_be_left_out(cams, pinch):

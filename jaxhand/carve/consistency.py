@@ -32,6 +32,7 @@ from ..camera import WORKSPACE_CENTER, WORKSPACE_SIZE_MM, Camera, project_numpy
 from ..errors import CarveError
 from ..render import rasterize
 from .api import carve
+from .checks import workspace_bounds
 from .mesh import box_faces
 
 __all__ = ["ViewReport", "Consistency", "view_consistency"]
@@ -77,19 +78,31 @@ def _hull_image(vm, cam: Camera, step: int) -> np.ndarray:
 
 def view_consistency(masks, cameras: Sequence[Camera], *, level: int = 6, center=WORKSPACE_CENTER,
                      size: float = WORKSPACE_SIZE_MM, min_explained: float = 0.85, max_carved: float = 0.5,
-                     step: int = 2) -> Consistency:
+                     step: int = 2, full=None) -> Consistency:
     """Leave-one-out agreement of every view with the others (see the module): ``masks``
     (N, H, W) {0, 255}, N >= 3 cameras; carving at ``level`` (coarse: the test is of
     agreement, not of detail). Views whose ``explained`` falls below ``min_explained`` or
     whose ``carved`` exceeds ``max_carved`` are named disagreeing, worst first, at most one
-    fewer than there are views minus two (two views are needed to carve the others)."""
+    fewer than there are views minus two (two views are needed to carve the others).
+
+    ``full``: the voxel model of all the views, carved at ``level`` or finer in the same
+    workspace (a fit's own carve), whose count at ``level`` is read instead of carving
+    them again (:meth:`VoxelModel.n_occupied_at`: the same count)."""
     masks = np.asarray(masks)
     n = len(cameras)
     if masks.ndim != 3 or len(masks) != n:
         raise CarveError(f"view_consistency: masks must be (N, H, W) for the {n} cameras, got {masks.shape}")
     if n < 3:
         return Consistency(tuple(ViewReport(c.name, 1.0, 0.0) for c in cameras))
-    full = carve(masks, cameras, level=level, center=center, size=size, allow_empty=True).n_occupied
+    if full is None:
+        full = carve(masks, cameras, level=level, center=center, size=size, allow_empty=True).n_occupied
+    else:
+        origin, edge = workspace_bounds(center, size)
+        if full.level < level or not np.allclose(np.asarray(full.origin), origin) or not np.isclose(full.size, edge):
+            raise CarveError(f"view_consistency: full= must be carved at level >= {level} in the same workspace "
+                             f"(origin {np.round(origin, 3).tolist()}, size {edge:g} mm); got level {full.level}, "
+                             f"origin {np.round(np.asarray(full.origin), 3).tolist()}, size {full.size:g} mm")
+        full = full.n_occupied_at(level)
     reports = []
     for v in range(n):
         keep = [u for u in range(n) if u != v]

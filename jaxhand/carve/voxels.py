@@ -174,8 +174,17 @@ class VoxelModel(eqx.Module):
         """Number of occupied finest voxels (BLACK of every level, expanded, plus GRAY of the
         last level)."""
         self._single("n_occupied")
+        return self.n_occupied_at(self.level)
+
+    def n_occupied_at(self, level: int) -> int:
+        """:attr:`n_occupied` of this model carved only to ``level`` (0..``self.level``): the
+        octree's levels up to ``level`` are those of that carve (the same octants, tested
+        the same way), so its count is read here without carving again."""
+        self._single("n_occupied_at()")
+        if not 0 <= level <= self.level:
+            raise CarveError(f"n_occupied_at(level={level}): level must be in 0..{self.level}")
         c = np.asarray(self.counts, dtype=np.int64)
-        return int(sum(c[lv, 0] * 8 ** (self.level - lv) for lv in range(self.level + 1)) + c[-1, 1])
+        return int(sum(c[lv, 0] * 8 ** (level - lv) for lv in range(level + 1)) + c[level, 1])
 
     # -- the octree, level by level
     def octants(self, level: int) -> tuple[np.ndarray, np.ndarray]:

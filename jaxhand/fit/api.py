@@ -53,16 +53,20 @@ def elapsed_ms(t0: float) -> float:
     return (time.perf_counter() - t0) * 1000.0
 
 
-def carve_and_field(masks, cameras: Sequence[Camera], settings: FitSettings, *, center=None):
+def carve_and_field(masks, cameras: Sequence[Camera], settings: FitSettings, *, center=None, carved=None):
     """Carve ``masks`` and build the field, timed: ``(voxel_model, field, {"carve": ms,
     "field": ms})``. ``center``: where to centre the field's crop (the expected hand
     centre, :func:`hand_centre` of the start pose), so that a forearm in the silhouettes
     runs off the crop's border instead of pulling the crop off the fingers; ``None``: the
-    voxel model's bounding box."""
-    t0 = time.perf_counter()
-    vm = carve(np.asarray(masks), cameras, level=settings.level, center=settings.center, size=settings.size)
-    jax.block_until_ready(vm)
-    t_carve = elapsed_ms(t0)
+    voxel model's bounding box. ``carved``: ``(voxel_model, ms)`` of these masks carved
+    already with the settings' level and workspace (the view check's), used instead."""
+    if carved is not None:
+        vm, t_carve = carved
+    else:
+        t0 = time.perf_counter()
+        vm = carve(np.asarray(masks), cameras, level=settings.level, center=settings.center, size=settings.size)
+        jax.block_until_ready(vm)
+        t_carve = elapsed_ms(t0)
     t0 = time.perf_counter()
     field = build_field(vm, level=settings.field_level, center=center)
     jax.block_until_ready(field)
@@ -113,7 +117,7 @@ def fit_frame(masks, cameras: Sequence[Camera], init_pose=None, settings: FitSet
     cameras_all = list(cameras)
     hands = hands_for(settings, model)
     times = {"silhouettes": float(time_silhouettes_ms), "views": 0.0, "init": 0.0, "fit": 0.0, "quality": 0.0}
-    masks, cameras, cons, dropped = _checked_views(masks_all, cameras_all, settings, times)
+    masks, cameras, cons, dropped, carved = _checked_views(masks_all, cameras_all, settings, times)
     wrist_free = settings.lm.freeze_wrist is False if settings.method == "lm" else not settings.paper.freeze_wrist
     if init_pose is None:
         starts = _located(masks, cameras, settings, hands, times)
@@ -121,7 +125,8 @@ def fit_frame(masks, cameras: Sequence[Camera], init_pose=None, settings: FitSet
     else:
         p0 = check_pose(init_pose, "init_pose")
         starts = [(h, p0) for h in hands]
-    vm, field, t = carve_and_field(masks, cameras, settings, center=hand_centre(starts[0][0], jnp.asarray(starts[0][1])))
+    vm, field, t = carve_and_field(masks, cameras, settings, center=hand_centre(starts[0][0], jnp.asarray(starts[0][1])),
+                                   carved=carved)
     times.update(t)
     cov = make_coverage(masks, cameras, settings.center) if (
         settings.method == "lm" and needs_coverage("lm", settings.lm)) else None
@@ -164,23 +169,34 @@ def check_drop_views(drop_views, names) -> None:
 
 def _checked_views(masks, cameras, settings: FitSettings, times):
     """The views' agreement (when ``settings.check_views``) and the views the fit keeps:
-    ``(masks, cameras, consistency or None, dropped names)``."""
+    ``(masks, cameras, consistency or None, dropped names, carved)``. The check reads the
+    count of every view's hull from the fit's own carve (made here, with empty results
+    allowed); ``carved`` is that ``(voxel_model, ms)`` where the fit can use it (no view
+    dropped, none empty, a non-empty model), else ``None`` (the fit carves, and raises what
+    a carve raises)."""
     t0 = time.perf_counter()
     names = [c.name for c in cameras]
     check_drop_views(settings.drop_views, names)
-    cons = None
+    cons, carved = None, None
     if settings.check_views and len(cameras) >= 3:
+        t1 = time.perf_counter()
+        vm = carve(masks, cameras, level=settings.level, center=settings.center, size=settings.size, allow_empty=True)
+        jax.block_until_ready(vm)
+        t_carve = elapsed_ms(t1)
         cons = view_consistency(masks, cameras, level=min(settings.level, 6), center=settings.center,
-                                size=settings.size)
+                                size=settings.size, full=vm)
+        if vm.n_occupied > 0 and all(np.any(m) for m in masks):
+            carved = (vm, t_carve)
+            t0 += t_carve / 1000.0  # the fit's own carve: timed as carving, not as the check
     drop = set(settings.drop_views) | (set(cons.disagreeing) if cons is not None and settings.drop_disagreeing
                                        else set())
     times["views"] += elapsed_ms(t0)
     if not drop:
-        return masks, cameras, cons, ()
+        return masks, cameras, cons, (), carved
     keep = [i for i, n in enumerate(names) if n not in drop]
     if len(keep) < 2:
         raise FitError(f"dropping the views {sorted(drop)} leaves {len(keep)} of {len(names)}; a fit needs two")
-    return masks[keep], [cameras[i] for i in keep], cons, tuple(n for n in names if n in drop)
+    return masks[keep], [cameras[i] for i in keep], cons, tuple(n for n in names if n in drop), None
 
 
 def _free_wrist(settings: FitSettings) -> FitSettings:
