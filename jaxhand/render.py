@@ -106,6 +106,9 @@ def rasterize(uv: np.ndarray, faces: np.ndarray, width: int, height: int, *, cul
 
 
 _skin_jit = top_level_jit(skin)
+#: One compiled program: called eagerly, ``posed_forearm`` ran ~25 operations one by one
+#: (each compiled on a first run; the quality check calls it for every fit).
+_posed_forearm_jit = top_level_jit(posed_forearm)
 
 
 def posed_vertices(model: HandModel, pose) -> np.ndarray:
@@ -139,7 +142,8 @@ def forearm_stub(model: HandModel, pose, length: float = 260.0):
     fv, ff = forearm_mesh(model.shape.scale, length)
     if model.side == "left":
         ff = ff[:, ::-1]  # the mirror turns the winding (as the left hand model's own faces)
-    return np.asarray(posed_forearm(model, jnp.asarray(pose, jnp.float32), fv), np.float64), ff
+    return np.asarray(_posed_forearm_jit(model, jnp.asarray(pose, jnp.float32), jnp.asarray(fv, jnp.float32)),
+                      np.float64), ff
 
 
 def _one_size(cameras, what: str) -> tuple[int, int]:
