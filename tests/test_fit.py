@@ -258,6 +258,28 @@ def test_explicit_jacobian_equals_autodiff(hand, field7, scene, cams4):
             assert rs.max() > 1.0 and np.abs(np.asarray(J)[-sil_rows:]).max() > 1.0
 
 
+def test_pick_reads_the_solves_own_evaluations(hand, field7, cams4):
+    """The hypotheses' pick takes each digit's data cost from the parts the solve returns
+    (its last accepted evaluation, through optimistix's auxiliary output): the same costs
+    as evaluating the hypotheses' poses again (``digit_costs``, the reference), on a fist
+    whose hypotheses differ per digit."""
+    from jaxhand.fit import lm as L
+    masks = render_silhouettes(hand, named_pose("fist"), cams4)
+    vm = carve(masks, cams4, level=LEVEL)
+    F = build_field(vm)
+    cov = make_coverage(masks, cams4)
+    s = LMSettings()
+    p0 = jnp.asarray(base_pose())
+    starts = L._curl_starts(hand, p0, L._fraction_table(tuple(s.starts), len(s.starts)))
+    outs = [L.solve_jit(hand, F, starts[i], p0, cov, s, L.solve_length(s), s.start_steps)
+            for i in range(len(s.starts))]
+    parts = jax.tree.map(lambda *a: jnp.stack(a), *[o[5] for o in outs])
+    got = np.asarray(L.digit_costs_of(*parts))
+    want = np.asarray(L.digit_costs(hand, F, jnp.stack([o[0] for o in outs]), cov, s))
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-2)
+    assert (got.argmin(0) == want.argmin(0)).all() and len(set(want.argmin(0).tolist())) > 1
+
+
 def test_forearm_in_the_silhouettes(hand, cams4, scene):
     """A capture whose silhouettes hold a forearm entering from the image border: the
     masks grow (and reach the border), the crop stays on the hand, and the fit with the

@@ -103,7 +103,7 @@ def refine_starts(model, field, starts, cover, settings: LMSettings):
     """Every start (K, 31) refined by ``settings.max_steps`` LM steps in one batch:
     ``(poses (K, 31), costs (K,))``. ``settings`` should free the wrist."""
     def one_start(p0):
-        pose, _, tc, _, _ = solve(model, field, p0, p0, cover, settings, settings.max_steps)
+        pose, _, tc, _, _, _ = solve(model, field, p0, p0, cover, settings, settings.max_steps)
         return pose, tc[-1]
 
     return jax.vmap(one_start)(starts)

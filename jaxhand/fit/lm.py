@@ -40,17 +40,16 @@ from .coverage import (FOREARM_PART, N_CONTOUR, Coverage, assign_contours, candi
                        contour_samples, coverage_candidates, coverage_residuals, empty_coverage, make_coverage)
 from .penalty import inside_rate, outside_distance
 from .pose import DIGIT_DOFS, DISTAL_FLEX, PROXIMAL_FLEX, check_pose, free_dofs
-from .objective import explicit_residuals, residual_args, residuals, residuals_and_jacobian  # noqa: F401
+from .objective import N_PARTS, explicit_residuals, residual_args, residuals, residuals_and_jacobian  # noqa: F401
 from .result import FitResult, fit_status
 from .settings import LMSettings, needs_coverage
 
-__all__ = ["solve", "solve_jit", "solve_length", "curl_start", "digit_costs", "hypotheses_round", "lm_core", "fit_lm",
+__all__ = ["solve", "solve_jit", "solve_length", "curl_start", "digit_costs", "digit_costs_of", "hypotheses_round", "lm_core", "fit_lm",
            # kept from before the split (their home is jaxhand.fit.coverage / .residuals)
            "residuals", "Coverage", "make_coverage", "contour_samples", "N_CONTOUR"]
 
-#: Parts of the hand model and its coverage candidates: 0 palm, 1-5 the digits (thumb
-#: first), 6 the forearm stub.
-_N_PARTS = FOREARM_PART + 1
+#: Parts of the hand model and its coverage candidates (``objective.N_PARTS``).
+_N_PARTS = N_PARTS
 _DIGIT_PARTS = slice(1, 1 + len(DIGITS))
 
 
@@ -59,21 +58,22 @@ def solve(model, field, pose0, prior, cover, settings: LMSettings, max_steps: in
     or fewer: ``cap`` (a number, traced: one compiled solve serves every round of a fit),
     the prior pulling toward ``prior`` (31,). Returns ``(pose, trace_pose (max_steps + 1,
     31), trace_cost (max_steps + 1,), iterations, done)``; the rows after the last step
-    repeat its state. Traceable (no jit of its own; :func:`solve_jit` is the jitted one)."""
+    repeat its state. Traceable (no jit of its own; :func:`solve_jit` is the jitted one).
+
+    Returned sixth: the pick's parts at the final pose (``objective._digit_parts``), taken
+    from the solver's last accepted evaluation (optimistix keeps its auxiliary output), so
+    that :func:`digit_costs_of` needs no evaluation of its own."""
     free = free_dofs(settings.freeze_wrist)
-    res = explicit_residuals(free, settings.objective, settings.forearm, settings.out_rows, settings.sil_rows)
-
-    def fn(x, a):
-        return res(x, a), None
-
+    fn = explicit_residuals(free, settings.objective, settings.forearm, settings.out_rows, settings.sil_rows,
+                            parts=True)
     args = residual_args(model, field, pose0, prior, cover, settings)
 
     solver = optx.LevenbergMarquardt(rtol=settings.rtol, atol=settings.atol,
                                      linear_solver=lx.Normal(lx.Cholesky()))
     tags = frozenset()
     x0 = pose0[jnp.asarray(free)]
-    f_struct = jax.eval_shape(lambda: fn(x0, args)[0])
-    state0 = solver.init(fn, x0, args, {}, f_struct, None, tags)
+    f_struct, aux_struct = jax.eval_shape(lambda: fn(x0, args))
+    state0 = solver.init(fn, x0, args, {}, f_struct, aux_struct, tags)
     # The solver state holds closures (linear operators) next to arrays: carry the arrays
     # through the loop and close over the rest, which no step changes.
     dyn0, static = eqx.partition(state0, eqx.is_array)
@@ -100,12 +100,12 @@ def solve(model, field, pose0, prior, cover, settings: LMSettings, max_steps: in
     n = max_steps + 1
     carry0 = (x0, dyn0, jnp.array(jnp.inf, jnp.float32), jnp.array(False), jnp.array(0),
               jnp.zeros((n,) + x0.shape, x0.dtype), jnp.zeros((n,), jnp.float32))
-    x, _, cost, done, k, tx, tc = jax.lax.while_loop(running, body, carry0)
+    x, dyn, cost, done, k, tx, tc = jax.lax.while_loop(running, body, carry0)
     after = jnp.arange(n) >= k
     tx = jnp.where(after[:, None], x, tx)
     tc = jnp.where(after, cost, tc)
     tp = jax.vmap(lambda xi: args.base.at[jnp.asarray(free)].set(xi))(tx)
-    return tp[-1], tp, tc, jnp.clip(k - 1, 0, max_steps), done
+    return tp[-1], tp, tc, jnp.clip(k - 1, 0, max_steps), done, eqx.combine(dyn, static).aux
 
 
 #: :func:`solve` jitted: ``settings`` and ``max_steps`` static, ``cap`` traced, so the
@@ -135,7 +135,16 @@ def digit_costs(model, field, hp, cover, settings: LMSettings):
         rc = settings.w_cover * coverage_residuals(cover, cand, assign, settings.cover_cap_mm)
         return c_out, rc, cpart[assign].reshape(-1)
 
-    c_out, rc, owner = jax.vmap(one)(hp)  # (K, 7), (K, S), (K, S)
+    return digit_costs_of(*jax.vmap(one)(hp))
+
+
+def digit_costs_of(c_out, rc, owner):
+    """:func:`digit_costs` (K, 5) from its parts per hypothesis: the squared outside
+    distances per part ``c_out`` (K, 7), the weighted coverage residuals ``rc`` (K, S) and
+    the part of each sample's assigned candidate ``owner`` (K, S) (int, or float32 as the
+    solve returns it). The solves return these of their final poses (:func:`solve`), so the
+    pick reads them instead of evaluating the hypotheses again."""
+    owner = owner.astype(jnp.int32)
     best = jnp.argmin(rc, axis=0)  # (S,) the hypothesis explaining each sample best
     attr = jnp.take_along_axis(owner, best[None], axis=0)[0]
     onehot = jax.nn.one_hot(attr, _N_PARTS, dtype=rc.dtype)  # (S, 7)
@@ -208,8 +217,8 @@ def _pick(model, field, outs, cover, settings, rows):
     the trace of the hypothesis with the lowest total cost, and its iterations."""
     if isinstance(outs, list):
         outs = jax.tree.map(lambda *a: jnp.stack(a), *outs)
-    hp, htp, htc, hit, _ = outs
-    costs = digit_costs(model, field, hp, cover, settings)  # (K, 5)
+    hp, htp, htc, hit, _, parts = outs
+    costs = digit_costs_of(*parts)  # (K, 5), what digit_costs(model, field, hp, cover, settings) gives
     best_total = jnp.argmin(htc[:, -1])
     combined = hp[best_total]
     pick = jnp.argmin(costs, axis=0)  # (5,)
@@ -232,7 +241,7 @@ def hypotheses_round(model, field, center, prior, cover, settings, curls, hsteps
     starts = _curl_starts(model, center, _fraction_table(curls, width or len(curls)))
     outs = _solve_starts(model, field, starts, len(curls), prior, cover, settings, length, hsteps)
     combined, tp1, tc1, it1 = _pick(model, field, outs, cover, settings, hsteps + 1)
-    pose, tp2, tc2, it2, done = solve_jit(model, field, combined, prior, cover, settings, length, polish_steps)
+    pose, tp2, tc2, it2, done, _ = solve_jit(model, field, combined, prior, cover, settings, length, polish_steps)
     return pose, [(tp1, tc1, hsteps + 1), (tp2, tc2, polish_steps + 1)], [it1, it2], done
 
 
@@ -251,7 +260,7 @@ def _rounds_scanned(model, field, pose0, cover, settings, rounds, width):
         starts = _curl_starts(model, center, fr)
         outs = _solve_starts(model, field, starts, width, pose0, cover, settings, length, cap[0])
         combined, tp1, tc1, it1 = _pick(model, field, outs, cover, settings, length + 1)
-        pose, tp2, tc2, it2, done = solve_jit(model, field, combined, pose0, cover, settings, length, cap[1])
+        pose, tp2, tc2, it2, done, _ = solve_jit(model, field, combined, pose0, cover, settings, length, cap[1])
         return pose, (tp1, tc1, it1, tp2, tc2, it2, done)
 
     pose, (tp1, tc1, it1, tp2, tc2, it2, done) = jax.lax.scan(body, pose0, (table, caps))
@@ -291,7 +300,7 @@ def lm_core(model, field, pose0, cover, settings: LMSettings):
     segments, its = [], []
     if len(curls) == 1:
         start = curl_start(model, pose0, curls[0])
-        pose, tp, tc, it, done = solve_jit(model, field, start, pose0, cover, settings, length, settings.max_steps)
+        pose, tp, tc, it, done, _ = solve_jit(model, field, start, pose0, cover, settings, length, settings.max_steps)
         segments, its = [(tp, tc, settings.max_steps + 1)], [it]
     if len(rounds) > 1 and is_traced(pose0):
         pose, seg, it, done = _rounds_scanned(model, field, pose0, cover, settings, rounds, width)

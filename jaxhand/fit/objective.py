@@ -46,13 +46,13 @@ from ..field import Field, field_value_and_grad
 from ..hand import HandModel, forward_kinematics
 from ..hand.model import blend_vertices, skin_pose_jacobian
 from ..hand.skeleton import N_DOF
-from .coverage import (ASSIGN_STRIDE, Coverage, assign_projected, coverage_candidates, coverage_terms,
-                       image_value_and_grad, project_rows, project_views)
+from .coverage import (ASSIGN_STRIDE, FOREARM_PART, Coverage, assign_projected, candidate_parts, coverage_candidates,
+                       coverage_terms, image_value_and_grad, project_rows, project_views)
 from .pose import DIP_DOFS, FINGER_DOFS, FINGER_SLICE, FLEX_DOFS, PIP_DOFS
 from .settings import LMSettings
 
 __all__ = ["DEG", "Weights", "ResidualArgs", "residual_args", "Term", "limit_term", "prior_term",
-           "coupling_term", "extension_term", "residuals", "residuals_and_jacobian", "explicit_residuals"]
+           "coupling_term", "extension_term", "residuals", "residuals_and_jacobian", "explicit_residuals", "N_PARTS"]
 
 #: Degrees per radian: the angle terms are in degrees.
 DEG = 180.0 / math.pi
@@ -176,17 +176,39 @@ def _silhouette_rows(args: ResidualArgs, uv, vc, sil_rows: int):
 
 
 def _outside_rows(args: ResidualArgs, v, full: bool, out_rows: int):
-    """The outside group's vertices: ``(ids, positions, distances, gradients)``, the
-    ``out_rows`` largest distances only (objective ``full``; 0 = every vertex)."""
+    """The outside group's vertices: ``(ids, positions, distances, gradients, every
+    vertex's distance)``, the ``out_rows`` largest distances only (objective ``full``; 0 =
+    every vertex)."""
     val, g = field_value_and_grad(args.field, v)
     nv = v.shape[0]
     if full and 0 < out_rows < nv:
         _, oid = jax.lax.top_k(val, out_rows)
-        return oid, v[oid], val[oid], g[oid]
-    return jnp.arange(nv), v, val, g
+        return oid, v[oid], val[oid], g[oid], val
+    return jnp.arange(nv), v, val, g, val
 
 
-def residuals_and_jacobian(x, args: ResidualArgs, *, free, objective, forearm=False, out_rows=0, sil_rows=0):
+#: Parts of the hand model and its coverage candidates: 0 palm, 1-5 the digits (thumb
+#: first), 6 the forearm stub.
+N_PARTS = FOREARM_PART + 1
+
+
+def _digit_parts(args: ResidualArgs, val, rc=None, assign=None, forearm=False):
+    """What the hypotheses' pick reads of an evaluation (see ``lm.digit_costs``): per part
+    the squared weighted outside distance of its vertices (N_PARTS,), and per contour
+    sample its weighted coverage residual and the part of its assigned candidate (as
+    float32), both (S,) (zeros without the coverage group)."""
+    model, w = args.model, args.w
+    d = w.out * jnp.maximum(val, 0.0)
+    c_out = jax.ops.segment_sum(d * d, jnp.asarray(model.part), num_segments=N_PARTS)
+    if rc is None:
+        z = jnp.zeros((args.cover.points.shape[0] * args.cover.points.shape[1],), val.dtype)
+        return c_out, z, z
+    owner = jnp.asarray(candidate_parts(model, forearm))[assign.reshape(-1)].astype(val.dtype)
+    return c_out, w.cover * rc.reshape(-1), owner
+
+
+def residuals_and_jacobian(x, args: ResidualArgs, *, free, objective, forearm=False, out_rows=0, sil_rows=0,
+                           parts=False):
     """:func:`residuals` and its Jacobian (R, len(free)), built explicitly from one forward
     kinematics pass and the analytic skinning Jacobian (``skin_pose_jacobian``) of only
     the vertices that have rows: the linear part optimistix materialises is then one small
@@ -198,7 +220,9 @@ def residuals_and_jacobian(x, args: ResidualArgs, *, free, objective, forearm=Fa
     squares is continuous in the pose, and equals the full penalty while at most that many
     vertices are outside). ``sil_rows`` (objective ``full``; 0 = off): the 2-D silhouette
     group, the ``sil_rows`` largest outside-the-mask distances (mm at the workspace) of the
-    hand candidates over every view (pixel-exact, where the voxel hull is coarse)."""
+    hand candidates over every view (pixel-exact, where the voxel hull is coarse).
+    ``parts``: also return, third, what the hypotheses' pick reads of this evaluation
+    (:func:`_digit_parts`), so that it needs no evaluation of its own."""
     model, w = args.model, args.w
     fr = jnp.asarray(free)
     pose = _pose_of(x, args, free)
@@ -206,7 +230,7 @@ def residuals_and_jacobian(x, args: ResidualArgs, *, free, objective, forearm=Fa
     v = blend_vertices(model, kin)
     nv = v.shape[0]
     full = objective == "full"
-    oid, vo, val, g = _outside_rows(args, v, full, out_rows)
+    oid, vo, val, g, val_all = _outside_rows(args, v, full, out_rows)
     ids, pos = [oid], [vo]
     if full:
         cand = coverage_candidates(model, pose, v, forearm)
@@ -248,7 +272,10 @@ def residuals_and_jacobian(x, args: ResidualArgs, *, free, objective, forearm=Fa
         if sil_rows:
             r.append(w.sil * sval)
             J.append(w.sil * jnp.einsum("sd,fsd->sf", sdv, Js[:, no + nc:]))
-    return jnp.concatenate(r), jnp.concatenate(J, 0)
+    if not parts:
+        return jnp.concatenate(r), jnp.concatenate(J, 0)
+    dp = _digit_parts(args, val_all, rc, assign, forearm) if full else _digit_parts(args, val_all)
+    return jnp.concatenate(r), jnp.concatenate(J, 0), dp
 
 
 # One traced program for every call with the same shapes and settings: an LM solve calls
@@ -256,24 +283,30 @@ def residuals_and_jacobian(x, args: ResidualArgs, *, free, objective, forearm=Fa
 # step's) and a fit runs several solves; as a nested jit, JAX traces its body once and
 # reuses the jaxpr (under vmap too), where inlined Python would be traced at each call.
 _residuals_and_jacobian_jit = jax.jit(residuals_and_jacobian,
-                                      static_argnames=("free", "objective", "forearm", "out_rows", "sil_rows"))
+                                      static_argnames=("free", "objective", "forearm", "out_rows", "sil_rows",
+                                                       "parts"))
 
 
-def explicit_residuals(free, objective, forearm, out_rows=0, sil_rows=0):
+def explicit_residuals(free, objective, forearm, out_rows=0, sil_rows=0, parts=False):
     """``residuals(x, args)`` as a ``custom_jvp`` whose tangent is the explicit Jacobian
-    times the tangent (what LM's linearisation then stores)."""
+    times the tangent (what LM's linearisation then stores). ``parts``: it returns
+    ``(residuals, the pick's parts)`` (:func:`_digit_parts`; their tangent is zero), from
+    the same evaluation."""
     kw = dict(free=tuple(free), objective=objective, forearm=bool(forearm), out_rows=int(out_rows),
-              sil_rows=int(sil_rows))
+              sil_rows=int(sil_rows), parts=bool(parts))
 
     @jax.custom_jvp
     def f(x, args):
-        return _residuals_and_jacobian_jit(x, args, **kw)[0]
+        out = _residuals_and_jacobian_jit(x, args, **kw)
+        return (out[0], out[2]) if parts else out[0]
 
     @f.defjvp
     def f_jvp(primals, tangents):
         x, args = primals
         dx, _ = tangents
-        r, J = _residuals_and_jacobian_jit(x, args, **kw)
-        return r, J @ dx
+        out = _residuals_and_jacobian_jit(x, args, **kw)
+        if not parts:
+            return out[0], out[1] @ dx
+        return (out[0], out[2]), (out[1] @ dx, jax.tree.map(jnp.zeros_like, out[2]))
 
     return f
