@@ -13,7 +13,7 @@ from the cache, is reported apart in the last column):
 * one residual-and-Jacobian evaluation of the ``lm`` objective (the jitted
   ``residuals_and_jacobian``) and one LM step: the compiled solve (``solve_jit``) run for
   ``1`` and ``1 + K`` steps from the same start, ``(t(1 + K) - t(1)) / K``;
-* the default cold frame (``fit_frame``: view check, carve, field, fit, quality), from the
+* the default cold frame (``fit_frame``: view check, carve, field, coverage, fit, quality), from the
   base pose, its own time breakdown beside;
 * the first-run and second-run wall time of the README command are
   ``benchmarks/startup.py``'s, tracking frames/s ``benchmarks/track.py``'s.

@@ -98,8 +98,9 @@ def fit_frame(masks, cameras: Sequence[Camera], init_pose=None, settings: FitSet
               model: HandModel | None = None, time_silhouettes_ms: float = 0.0) -> tuple[FitResult, object]:
     """Fit one frame: carve ``masks`` (N, H, W), build the field, run the method, and say how
     far the result can be trusted. Returns ``(result, voxel_model)``; ``result.time_ms``
-    holds ``silhouettes``, ``init``, ``carve``, ``field``, ``fit``, ``quality`` and ``total``
-    in ms; ``result.quality`` the :class:`jaxhand.fit.quality.Quality` (per-view IoU, the
+    holds ``silhouettes``, ``views`` (the view check), ``init``, ``carve``, ``field``,
+    ``coverage`` (the silhouettes' contours and distance images), ``fit``, ``quality`` and
+    ``total`` in ms; ``result.quality`` the :class:`jaxhand.fit.quality.Quality` (per-view IoU, the
     flag); ``result.side`` the side fitted.
 
     ``init_pose`` (31,): the start (its wrist is kept when the settings freeze it; where the
@@ -128,8 +129,10 @@ def fit_frame(masks, cameras: Sequence[Camera], init_pose=None, settings: FitSet
     vm, field, t = carve_and_field(masks, cameras, settings, center=hand_centre(starts[0][0], jnp.asarray(starts[0][1])),
                                    carved=carved)
     times.update(t)
+    t0 = time.perf_counter()
     cov = make_coverage(masks, cameras, settings.center) if (
         settings.method == "lm" and needs_coverage("lm", settings.lm)) else None
+    times["coverage"] = elapsed_ms(t0)
     best = _fit_starts(starts, field, cov, masks, cameras, settings, times, cons)
     if init_pose is not None and wrist_free and best.quality.flag != "good":
         # A start that does not explain the silhouettes (turned end for end, mirrored, far
