@@ -126,8 +126,8 @@ def fit_frame(masks, cameras: Sequence[Camera], init_pose=None, settings: FitSet
     else:
         p0 = check_pose(init_pose, "init_pose")
         starts = [(h, p0) for h in hands]
-    vm, field, t = carve_and_field(masks, cameras, settings, center=hand_centre(starts[0][0], jnp.asarray(starts[0][1])),
-                                   carved=carved)
+    centre = hand_centre(starts[0][0], jnp.asarray(starts[0][1]))
+    vm, field, t = carve_and_field(masks, cameras, settings, center=centre, carved=carved)
     times.update(t)
     t0 = time.perf_counter()
     cov = make_coverage(masks, cameras, settings.center) if (

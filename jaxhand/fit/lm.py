@@ -44,7 +44,8 @@ from .objective import N_PARTS, explicit_residuals, residual_args, residuals, re
 from .result import FitResult, fit_status
 from .settings import LMSettings, needs_coverage
 
-__all__ = ["solve", "solve_jit", "solve_length", "curl_start", "digit_costs", "digit_costs_of", "hypotheses_round", "lm_core", "fit_lm",
+__all__ = ["solve", "solve_jit", "solve_length", "curl_start", "digit_costs", "digit_costs_of", "hypotheses_round",
+           "lm_core", "fit_lm",
            # kept from before the split (their home is jaxhand.fit.coverage / .residuals)
            "residuals", "Coverage", "make_coverage", "contour_samples", "N_CONTOUR"]
 
@@ -57,12 +58,13 @@ def solve(model, field, pose0, prior, cover, settings: LMSettings, max_steps: in
     """LM from ``pose0`` (31,) for at most ``max_steps`` (static: the trace's length) steps,
     or fewer: ``cap`` (a number, traced: one compiled solve serves every round of a fit),
     the prior pulling toward ``prior`` (31,). Returns ``(pose, trace_pose (max_steps + 1,
-    31), trace_cost (max_steps + 1,), iterations, done)``; the rows after the last step
-    repeat its state. Traceable (no jit of its own; :func:`solve_jit` is the jitted one).
+    31), trace_cost (max_steps + 1,), iterations, done, parts)``; the rows after the last
+    step repeat its state. Traceable (no jit of its own; :func:`solve_jit` is the jitted one).
 
-    Returned sixth: the pick's parts at the final pose (``objective._digit_parts``), taken
-    from the solver's last accepted evaluation (optimistix keeps its auxiliary output), so
-    that :func:`digit_costs_of` needs no evaluation of its own."""
+    ``parts``: what the hypotheses' pick reads at the final pose
+    (``objective._digit_parts``), taken from the solver's last accepted evaluation
+    (optimistix keeps its auxiliary output), so that :func:`digit_costs_of` needs no
+    evaluation of its own."""
     free = free_dofs(settings.freeze_wrist)
     fn = explicit_residuals(free, settings.objective, settings.forearm, settings.out_rows, settings.sil_rows,
                             parts=True)
