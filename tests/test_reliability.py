@@ -136,6 +136,26 @@ def test_a_shifted_view_is_named_before_the_fit(cams, pinch):
         view_consistency(pinch, cams, full=carve(pinch, cams, level=7, center=np.add(WORKSPACE_CENTER, (5.0, 0, 0))))
 
 
+def test_the_view_check_falls_back_when_the_fits_carve_fails(cams, pinch, monkeypatch):
+    """The view check reads its count from the fit's own carve; where that carve raises
+    (here made to, as an overflow would), the check carves its own coarse model and the fit
+    carves as before: the same report and the same pose."""
+    import jaxhand.fit.api as api
+    hand = default_hand()
+    res0, _ = fit_frame(pinch, cams, base_pose(), FitSettings(), model=hand)
+    real = api.carve
+
+    def failing(masks, cameras, **kw):
+        if kw.get("allow_empty"):
+            raise CarveError("octree overflow (made up)")
+        return real(masks, cameras, **kw)
+
+    monkeypatch.setattr(api, "carve", failing)
+    res1, _ = fit_frame(pinch, cams, base_pose(), FitSettings(), model=hand)
+    assert res1.consistency == res0.consistency and res1.consistency.disagreeing == ()
+    np.testing.assert_array_equal(np.asarray(res1.pose), np.asarray(res0.pose))
+
+
 def test_a_view_from_another_frame_is_flagged_and_can_be_left_out(cams, pinch):
     """The top view's mask from another pose carves little away, but the fitted model
     explains it far worse than the others: the frame is not good and names the view;

@@ -24,7 +24,7 @@ import numpy as np
 from ..camera import Camera
 from ..carve import carve
 from ..carve.consistency import view_consistency
-from ..errors import FitError
+from ..errors import CarveError, FitError
 from ..field import build_field
 from ..hand import HandModel, default_hand, mirror_hand, skin
 from ..cpu_options import FITTER_OPTIONS
@@ -183,12 +183,16 @@ def _checked_views(masks, cameras, settings: FitSettings, times):
     cons, carved = None, None
     if settings.check_views and len(cameras) >= 3:
         t1 = time.perf_counter()
-        vm = carve(masks, cameras, level=settings.level, center=settings.center, size=settings.size, allow_empty=True)
-        jax.block_until_ready(vm)
+        try:
+            vm = carve(masks, cameras, level=settings.level, center=settings.center, size=settings.size,
+                       allow_empty=True)
+            jax.block_until_ready(vm)
+        except CarveError:  # e.g. an overflow at the fit's level: the check carves its own, coarser
+            vm = None
         t_carve = elapsed_ms(t1)
         cons = view_consistency(masks, cameras, level=min(settings.level, 6), center=settings.center,
                                 size=settings.size, full=vm)
-        if vm.n_occupied > 0 and all(np.any(m) for m in masks):
+        if vm is not None and vm.n_occupied > 0 and all(np.any(m) for m in masks):
             carved = (vm, t_carve)
             t0 += t_carve / 1000.0  # the fit's own carve: timed as carving, not as the check
     drop = set(settings.drop_views) | (set(cons.disagreeing) if cons is not None and settings.drop_disagreeing
