@@ -212,15 +212,15 @@ def _solve_starts(model, field, starts, n, prior, cover, settings, length, cap):
     return outs + [outs[-1]] * (int(starts.shape[0]) - n)
 
 
-@cached_jit(static_argnames=("settings", "rows"), cpu_options=FITTER_OPTIONS)
-def _pick(model, field, outs, cover, settings, rows):
+@cached_jit(static_argnames=("rows",), cpu_options=FITTER_OPTIONS)
+def _pick(outs, rows):
     """From the solved hypotheses (stacked, or a list of one output each): per digit the
     hypothesis that explains that digit's data best, combined into one pose; the rows of
     the trace of the hypothesis with the lowest total cost, and its iterations."""
     if isinstance(outs, list):
         outs = jax.tree.map(lambda *a: jnp.stack(a), *outs)
     hp, htp, htc, hit, _, parts = outs
-    costs = digit_costs_of(*parts)  # (K, 5), what digit_costs(model, field, hp, cover, settings) gives
+    costs = digit_costs_of(*parts)  # (K, 5): what digit_costs gives of the poses hp
     best_total = jnp.argmin(htc[:, -1])
     combined = hp[best_total]
     pick = jnp.argmin(costs, axis=0)  # (5,)
@@ -242,7 +242,7 @@ def hypotheses_round(model, field, center, prior, cover, settings, curls, hsteps
     length = solve_length(settings)
     starts = _curl_starts(model, center, _fraction_table(curls, width or len(curls)))
     outs = _solve_starts(model, field, starts, len(curls), prior, cover, settings, length, hsteps)
-    combined, tp1, tc1, it1 = _pick(model, field, outs, cover, settings, hsteps + 1)
+    combined, tp1, tc1, it1 = _pick(outs, hsteps + 1)
     pose, tp2, tc2, it2, done, _ = solve_jit(model, field, combined, prior, cover, settings, length, polish_steps)
     return pose, [(tp1, tc1, hsteps + 1), (tp2, tc2, polish_steps + 1)], [it1, it2], done
 
@@ -261,7 +261,7 @@ def _rounds_scanned(model, field, pose0, cover, settings, rounds, width):
         fr, cap = x
         starts = _curl_starts(model, center, fr)
         outs = _solve_starts(model, field, starts, width, pose0, cover, settings, length, cap[0])
-        combined, tp1, tc1, it1 = _pick(model, field, outs, cover, settings, length + 1)
+        combined, tp1, tc1, it1 = _pick(outs, length + 1)
         pose, tp2, tc2, it2, done, _ = solve_jit(model, field, combined, pose0, cover, settings, length, cap[1])
         return pose, (tp1, tc1, it1, tp2, tc2, it2, done)
 
