@@ -60,17 +60,20 @@ def carve_and_field(masks, cameras: Sequence[Camera], settings: FitSettings, *, 
     runs off the crop's border instead of pulling the crop off the fingers; ``None``: the
     voxel model's bounding box. ``carved``: ``(voxel_model, ms)`` of these masks carved
     already with the settings' level and workspace (the view check's), used instead."""
-    if carved is not None:
-        vm, t_carve = carved
-    else:
-        t0 = time.perf_counter()
-        vm = carve(np.asarray(masks), cameras, level=settings.level, center=settings.center, size=settings.size)
-        jax.block_until_ready(vm)
-        t_carve = elapsed_ms(t0)
+    vm, t_carve = carved if carved is not None else _timed_carve(masks, cameras, settings)
     t0 = time.perf_counter()
     field = build_field(vm, level=settings.field_level, center=center)
     jax.block_until_ready(field)
     return vm, field, {"carve": t_carve, "field": elapsed_ms(t0)}
+
+
+def _timed_carve(masks, cameras, settings: FitSettings, allow_empty: bool = False):
+    """``(voxel_model, ms)``: ``masks`` carved at the settings' level and workspace."""
+    t0 = time.perf_counter()
+    vm = carve(np.asarray(masks), cameras, level=settings.level, center=settings.center, size=settings.size,
+               allow_empty=allow_empty)
+    jax.block_until_ready(vm)
+    return vm, elapsed_ms(t0)
 
 
 def hands_for(settings: FitSettings, model: HandModel | None = None) -> list[HandModel]:
@@ -182,14 +185,10 @@ def _checked_views(masks, cameras, settings: FitSettings, times):
     check_drop_views(settings.drop_views, names)
     cons, carved = None, None
     if settings.check_views and len(cameras) >= 3:
-        t1 = time.perf_counter()
         try:
-            vm = carve(masks, cameras, level=settings.level, center=settings.center, size=settings.size,
-                       allow_empty=True)
-            jax.block_until_ready(vm)
+            vm, t_carve = _timed_carve(masks, cameras, settings, allow_empty=True)
         except CarveError:  # e.g. an overflow at the fit's level: the check carves its own, coarser
             vm = None
-        t_carve = elapsed_ms(t1)
         cons = view_consistency(masks, cameras, level=min(settings.level, 6), center=settings.center,
                                 size=settings.size, full=vm)
         if vm is not None and vm.n_occupied > 0 and all(np.any(m) for m in masks):
