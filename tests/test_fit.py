@@ -258,6 +258,40 @@ def test_explicit_jacobian_equals_autodiff(hand, field7, scene, cams4):
             assert rs.max() > 1.0 and np.abs(np.asarray(J)[-sil_rows:]).max() > 1.0
 
 
+def test_outside_distance_image_against_an_exact_transform(scene):
+    """The silhouette rows' 2-D outside distance, computed on a crop around the hand, equals
+    scipy's exact Euclidean transform of the whole image within the margin of the hand's
+    bounding box, and beyond it lies between the exact distance and the exact distance plus
+    twice the way out of the crop (the triangle inequality of its bound); an empty mask and
+    a hand at the image border are handled; ``out=`` is written."""
+    from scipy.ndimage import distance_transform_edt
+    from jaxhand.fit.coverage import EXACT_MARGIN_PX, outside_distance_image
+    masks = np.asarray(scene[1])
+    edge = np.zeros_like(masks[0])
+    edge[:40, -30:] = 255  # a hand pixel block in the corner: the crop meets the border
+    for m, margin in [(masks[0], None), (masks[3], 64), (masks[1], 8), (masks[2], 0), (edge, 16)]:
+        exact = np.maximum(distance_transform_edt(m == 0) - 0.5, 0.0)
+        got = outside_distance_image(m, margin=margin)
+        margin = EXACT_MARGIN_PX if margin is None else margin
+        assert got.shape == m.shape and got.dtype == np.float32
+        rows, cols = np.flatnonzero((m > 0).any(1)), np.flatnonzero((m > 0).any(0))
+        y0, y1 = max(rows[0] - margin, 0), min(rows[-1] + margin + 1, m.shape[0])
+        x0, x1 = max(cols[0] - margin, 0), min(cols[-1] + margin + 1, m.shape[1])
+        np.testing.assert_allclose(got[y0:y1, x0:x1], exact[y0:y1, x0:x1], atol=1e-3)
+        yy, xx = np.mgrid[:m.shape[0], :m.shape[1]]
+        way_out = np.hypot(np.clip(yy, y0, y1 - 1) - yy, np.clip(xx, x0, x1 - 1) - xx)
+        beyond = way_out > 0
+        if margin < 64:
+            assert beyond.sum() > 1000  # the bound is exercised
+            assert np.abs(got - exact)[beyond].max() > 0.5  # and is a bound, not the exact value
+        assert np.all(got[beyond] >= exact[beyond] - 1e-3)
+        assert np.all(got[beyond] <= exact[beyond] + 2 * way_out[beyond] + 1e-3)
+    out = np.full(masks[0].shape, -1.0, np.float32)
+    assert outside_distance_image(masks[0], out=out) is out and out.min() == 0.0
+    empty = outside_distance_image(np.zeros((48, 64), np.uint8))
+    assert empty.shape == (48, 64) and np.all(np.isfinite(empty)) and empty.min() > 100  # nothing to be near
+
+
 def test_pick_reads_the_solves_own_evaluations(hand, field7, cams4):
     """The hypotheses' pick takes each digit's data cost from the parts the solve returns
     (its last accepted evaluation, through optimistix's auxiliary output): the same costs

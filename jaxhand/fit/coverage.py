@@ -25,7 +25,7 @@ from ..hand import DIGITS, HandModel
 from ..hand.forearm import forearm_points, posed_forearm
 
 __all__ = ["N_CONTOUR", "ASSIGN_STRIDE", "FOREARM_PART", "Coverage", "contour_samples", "stack_cameras", "mm_per_px",
-           "outside_distance_image", "make_coverage", "empty_coverage", "image_value_and_grad", "project_rows",
+           "outside_distance_image", "EXACT_MARGIN_PX", "make_coverage", "empty_coverage", "image_value_and_grad", "project_rows",
            "project_views", "coverage_candidates", "candidate_parts", "assign_contours", "assign_projected",
            "coverage_terms", "coverage_residuals"]
 
@@ -81,19 +81,58 @@ def mm_per_px(cameras, center) -> jnp.ndarray:
     return jnp.asarray(np.asarray(out, np.float32))
 
 
-def outside_distance_image(mask, slack: float = 0.5) -> np.ndarray:
+#: Pixels of exact distance around the bounding box of a mask's hand pixels in
+#: :func:`outside_distance_image` (beyond it: the bound described there).
+EXACT_MARGIN_PX = 128
+
+
+def outside_distance_image(mask, slack: float = 0.5, *, margin: int | None = None, out=None) -> np.ndarray:
     """(H, W) float32: per pixel centre the distance (px) to the nearest hand pixel centre
     less ``slack`` (default half a pixel: a point on the outline between a hand and a
-    background pixel reads 0), 0 on the hand."""
+    background pixel reads 0), 0 on the hand.
+
+    Exact within ``margin`` px (default :data:`EXACT_MARGIN_PX`) of the bounding box of the
+    hand pixels: the transform runs on that crop only, which holds every hand pixel. A pixel
+    ``p`` beyond it reads ``d(c) + |p - c|``, ``c`` the crop pixel nearest to ``p``: an upper
+    bound of its distance that is exact straight out from the crop and grows as the true
+    distance does (a point that far out is pulled toward the hand all the same). The crop
+    and the in-place arithmetic are what make it cheap (a hand covering a few percent of a
+    640 x 480 image: about a third of the whole image's transform). A mask without hand
+    pixels reads the whole image's transform (cv2's large value everywhere). ``out``: an
+    (H, W) float32 C-contiguous array to write into (returned)."""
     m = np.asarray(mask) > 0
-    d = cv2.distanceTransform((~m).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-    return np.maximum(d - slack, 0.0).astype(np.float32)
+    H, W = m.shape
+    M = EXACT_MARGIN_PX if margin is None else int(margin)
+    rows, cols = np.flatnonzero(m.any(1)), np.flatnonzero(m.any(0))
+    if rows.size == 0:
+        y0, y1, x0, x1 = 0, H, 0, W
+    else:
+        y0, y1 = max(int(rows[0]) - M, 0), min(int(rows[-1]) + M + 1, H)
+        x0, x1 = max(int(cols[0]) - M, 0), min(int(cols[-1]) + M + 1, W)
+    crop = np.ascontiguousarray(~m[y0:y1, x0:x1]).astype(np.uint8)
+    d = cv2.distanceTransform(crop, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    if out is None:
+        out = np.empty((H, W), np.float32)
+    cv2.copyMakeBorder(d, y0, H - y1, x0, W - x1, cv2.BORDER_REPLICATE, dst=out)
+    # Beyond the crop, |p - c| band by band (no full-image temporaries).
+    ox = np.maximum(np.maximum(x0 - np.arange(W), np.arange(W) - (x1 - 1)), 0).astype(np.float32)
+    out[y0:y1, :x0] += ox[:x0]
+    out[y0:y1, x1:] += ox[x1:]
+    for ys in (slice(0, y0), slice(y1, H)):
+        oy = np.maximum(np.maximum(y0 - np.arange(H)[ys], np.arange(H)[ys] - (y1 - 1)), 0).astype(np.float32)
+        if oy.size:
+            out[ys] += np.sqrt(oy[:, None] ** 2 + ox[None, :] ** 2)
+    out -= np.float32(slack)
+    np.maximum(out, np.float32(0.0), out=out)
+    return out
 
 
 def make_coverage(masks, cameras, center=(0.0, 0.0, 0.0)) -> Coverage:
     """Build the silhouette data of one frame from its masks (N, H, W) and cameras."""
     pts = np.stack([contour_samples(m) for m in masks])
-    dt = np.stack([outside_distance_image(m) for m in masks])
+    dt = np.empty((len(masks),) + np.shape(masks[0]), np.float32)
+    for m, o in zip(masks, dt):
+        outside_distance_image(m, out=o)
     return Coverage(*stack_cameras(cameras), jnp.asarray(pts), mm_per_px(cameras, center), jnp.asarray(dt))
 
 
