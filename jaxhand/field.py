@@ -12,8 +12,9 @@ the model, holding
   along the voxel model's surface. It is exact at cell centres up to ``max_dist`` mm
   outside (the clamp beyond) and ``max_inside`` mm inside.
 
-The distance transform is the exact separable squared-EDT (one min-plus pass per axis,
-Saito-Toriwaki / Felzenszwalb's decomposition), each pass limited to a window of
+The distance transform is the exact separable squared-EDT (one pass per axis,
+Saito-Toriwaki / Felzenszwalb's decomposition: the first the 1-D distance on each line by
+doubling, the others min-plus windows), each pass limited to a window of
 ``max_dist`` mm: within the window it is exact, beyond it the value is clamped. Its cost is
 ``crop**3 * (2 W + 1) * 3`` small-integer operations, proportional to the region the hand
 occupies, not to the 512 mm workspace. Everything is jittable: the fitter may build the
@@ -176,11 +177,40 @@ def _minplus(g, axis, W):
     return jnp.minimum(out, _BIG)
 
 
+def _shifted(g, s, axis, fill):
+    """``g`` shifted by ``s`` cells along ``axis`` (``out[x] = g[x + s]``; ``fill`` beyond)."""
+    pad = [(0, 0)] * 3
+    pad[axis] = (abs(s), abs(s))
+    return jax.lax.slice_in_dim(jnp.pad(g, pad, constant_values=fill), abs(s) + s, abs(s) + s + g.shape[axis],
+                                axis=axis)
+
+
+def _line_distance(sites, axis, W, pred):
+    """Distance (cells, int16) along ``axis`` to the nearest site on the cell's line, exact
+    up to ``W`` (beyond: > ``W``). By doubling: after the step of shift ``s`` every distance
+    below ``2 s`` is exact (the cell ``s`` nearer to its site has an exact distance by then,
+    and its own plus ``s``), so ``ceil(log2(W + 1))`` steps of 3 reads replace one step of
+    ``2 W + 1`` (the first pass's window on the leading axis is the slowest memory access of
+    the transform: 35 -> 66-76 ms of 83 at level 8; no change at level 7)."""
+    far = jnp.int16(4 * W + 4)
+    d = jnp.where(sites, jnp.int16(0), far)
+    s = 1
+    while s <= W:
+        step = lambda d, s=s: jnp.minimum(d, jnp.minimum(_shifted(d, s, axis, far), _shifted(d, -s, axis, far))
+                                          + jnp.int16(s))
+        d = _materialise(pred, step, d)
+        s *= 2
+    return d
+
+
 def _sq_edt(sites, W, pred):
     """Squared distance (cells^2, int16) from each cell centre to the nearest site, exact
-    up to ``W`` cells (beyond: >= W**2 + 1 or ``_BIG``)."""
-    g = jnp.where(sites, jnp.int16(0), jnp.int16(_BIG))
-    for ax in range(3):
+    up to ``W`` cells (beyond: >= W**2 + 1 or ``_BIG``). The first pass (binary sites, axis
+    0) is the 1-D distance on each line (:func:`_line_distance`), squared; the others are
+    min-plus passes."""
+    d = _line_distance(sites, 0, W, pred)
+    g = jnp.where(d <= W, d * d, jnp.int16(_BIG)).astype(jnp.int16)
+    for ax in (1, 2):
         g = _materialise(pred, functools.partial(_minplus, axis=ax, W=W), g)
     return g
 

@@ -74,6 +74,28 @@ def test_values_at_cell_centres_match_exact_edt(field7):
     np.testing.assert_allclose(got, sdf.reshape(-1)[pick], atol=1e-3)
 
 
+def test_squared_transform_matches_scipy_for_every_window():
+    """The squared transform (the first pass a 1-D distance by doubling, the others min-plus
+    windows) against scipy's exact transform: equal wherever the nearest site is within the
+    window on every axis (in particular wherever the distance is at most ``W``), and never
+    below the exact value; windows on both sides of the doubling's powers of two."""
+    rng = np.random.default_rng(5)
+    sites = np.zeros((30, 26, 34), bool)
+    for _ in range(8):
+        sites[tuple(rng.integers(0, n) for n in sites.shape)] = True
+    d2, idx = ndimage.distance_transform_edt(~sites, return_indices=True)
+    d2 = np.round(d2 ** 2).astype(int)
+    reach = np.abs(idx - np.indices(sites.shape)).max(0)  # the nearest site's largest axis offset
+    pred = jnp.bool_(True)
+    for W in (1, 2, 3, 4, 7, 8, 9, 16, 17):
+        got = np.asarray(jax.jit(lambda s, p, W=W: Fd._sq_edt(s, W, p))(jnp.asarray(sites), pred)).astype(int)
+        inw = reach <= W
+        np.testing.assert_array_equal(got[inw], d2[inw])
+        assert np.all(got >= np.minimum(d2, Fd._BIG))
+        assert np.all(got[d2 > 3 * W * W] >= W * W + 1)  # far cells read as beyond the window
+        assert inw.sum() > 100 and (~inw).sum() > 100  # both sides are exercised
+
+
 def test_distance_is_correct_60mm_out(model7, field7):
     """Against the brute-force distance to the model's voxel centres (no crop involved)."""
     vm, f = model7[0], field7
