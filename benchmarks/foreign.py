@@ -181,7 +181,8 @@ def main(argv=None) -> int:
     ap.add_argument("--variants", nargs="+", default=None, metavar="HAND",
                     help="the colour and 3-view cases only for these hands (default: every hand)")
     ap.add_argument("--config", default=None, metavar="TOML",
-                    help="fit settings from this config's [fit] / [lm] / [paper] tables (e.g. another search)")
+                    help="fit settings from this config's [fit] / [lm] / [paper] / [init] tables "
+                         "(e.g. another search)")
     a = ap.parse_args(argv)
     root = Path(a.out)
     base = load_config(a.config).fit if a.config else FitSettings()

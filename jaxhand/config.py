@@ -12,6 +12,7 @@ from pathlib import Path
 from .errors import ConfigError, JaxhandError
 from .files import check_keys, read_toml
 from .fit import FitSettings, LMSettings, PaperSettings
+from .fit.settings import InitSettings
 
 __all__ = ["Config", "load_config", "build_settings", "DEFAULT_CONFIG"]
 
@@ -65,11 +66,12 @@ def load_config(path=None) -> Config:
         path = DEFAULT_CONFIG
     p = Path(path)
     doc = read_toml(p, what="config")
-    check_keys(doc, ("scene", "fit", "paper", "lm"), f"config {p}", error=ConfigError, what="table")
+    check_keys(doc, ("scene", "fit", "paper", "lm", "init"), f"config {p}", error=ConfigError, what="table")
     scene = doc.get("scene", {})
     check_keys(scene, ("pose", "rig"), f"config {p} [scene]", error=ConfigError)
     paper = build_settings(PaperSettings, doc.get("paper", {}), f"config {p} [paper]")
     lm = build_settings(LMSettings, doc.get("lm", {}), f"config {p} [lm]")
+    init = build_settings(InitSettings, doc.get("init", {}), f"config {p} [init]")
     fit_tab = dict(doc.get("fit", {}))
-    fit = build_settings(FitSettings, fit_tab, f"config {p} [fit]", paper=paper, lm=lm)
+    fit = build_settings(FitSettings, fit_tab, f"config {p} [fit]", paper=paper, lm=lm, init=init)
     return Config(fit=fit, scene_pose=scene.get("pose", "paper-mp10"), scene_rig=scene.get("rig", "4view"))

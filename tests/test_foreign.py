@@ -126,3 +126,48 @@ def test_foreign_benchmark_small(tmp_path):
         assert r["side"] == "left" and r["flag"] in QUALITY_FLAGS
         assert r["tip_mean"] < 20.0, (fr, r)
     assert abs(rows["mp30"]["index_mp_deg"] - rows["open"]["index_mp_deg"] - 30.0) < 12.0
+
+
+def test_restart_starts_are_flat_hands_at_and_beside_the_wrist():
+    """The restarts: a flat hand at the fit's wrist, and where a shift is given the same
+    moved that far along the hand's radial and distal axes (both ways), the wrist turned
+    the same."""
+    from jaxhand.fit.init import restart_starts
+    p = _turned(named_pose("fist"), [0.3, 0.5, 0.8], 70)
+    one = restart_starts(p, 0.0)
+    assert one.shape == (1, 31) and np.all(one[0, 6:] == 0) and np.allclose(one[0, :6], p[:6])
+    five = restart_starts(p, 18.0)
+    assert five.shape == (5, 31) and np.all(five[:, 6:] == 0) and np.allclose(five[:, 3:6], p[3:6])
+    R = rotvecs_to_matrices_np(p[3:6].astype(np.float64))
+    moves = (five[1:, :3] - p[:3]) @ R  # in the hand frame (distal, radial, dorsal)
+    np.testing.assert_allclose(moves, [[0, -18, 0], [0, 18, 0], [-18, 0, 0], [18, 0, 0]], atol=1e-3)
+
+
+def test_a_located_fit_that_is_not_good_is_fitted_again_from_its_own_wrist(cams, monkeypatch):
+    """Where the global initialisation's start is poor (here: every finger curled to its
+    limit, the wrist 15 mm off), the fit from it is flagged; ``InitSettings.restart`` fits
+    again from a flat hand at the fitted wrist and keeps the better fit, which recovers the
+    hand. A fit that is good from the start is not fitted again."""
+    import dataclasses
+    import jaxhand.fit.api as api
+    hand = default_hand()
+    p = named_pose("paper-mp10")
+    masks = render_silhouettes(hand, p, cams)
+    true_tips = np.asarray(fingertips(hand, jnp.asarray(p)))
+    bad = np.array(p, np.float32)
+    bad[6:] = np.asarray(hand.upper)[6:]
+    bad[0] += 15.0
+    monkeypatch.setattr(api, "_located", lambda masks, cameras, settings, hands, times: [(hands[0], bad)])
+    calls = []
+    restarted = api._restarted
+    monkeypatch.setattr(api, "_restarted", lambda best, *a: calls.append(best.quality.flag) or restarted(best, *a))
+    fs = FitSettings(side="right")
+    off = dataclasses.replace(fs, init=dataclasses.replace(fs.init, restart=False))
+    res0, _ = fit_frame(masks, cams, None, off, model=hand)
+    assert res0.quality.flag != "good" and _tip_error(res0, true_tips).mean() > 20.0 and not calls
+    res, _ = fit_frame(masks, cams, None, fs, model=hand)
+    assert calls == [res0.quality.flag]
+    assert res.quality.flag == "good" and _tip_error(res, true_tips).mean() < 4.0
+    monkeypatch.setattr(api, "_located", lambda masks, cameras, settings, hands, times: [(hands[0], p)])
+    res2, _ = fit_frame(masks, cams, None, fs, model=hand)
+    assert res2.quality.flag == "good" and len(calls) == 1  # good from the start: no second fit

@@ -30,7 +30,7 @@ from ..hand import HandModel, default_hand, mirror_hand, skin
 from ..cpu_options import FITTER_OPTIONS
 from ..program_cache import cached_jit
 from .coverage import make_coverage
-from .init import locate
+from .init import locate, restart_starts
 from .lm import fit_lm
 from .paper import fit_paper
 from .pose import check_pose
@@ -137,12 +137,16 @@ def fit_frame(masks, cameras: Sequence[Camera], init_pose=None, settings: FitSet
         settings.method == "lm" and needs_coverage("lm", settings.lm)) else None
     times["coverage"] = elapsed_ms(t0)
     best = _fit_starts(starts, field, cov, masks, cameras, settings, times, cons)
+    located = init_pose is None
     if init_pose is not None and wrist_free and best.quality.flag != "good":
         # A start that does not explain the silhouettes (turned end for end, mirrored, far
         # off): where the wrist may move, the global initialisation gets its chance too.
         alt = _fit_starts(_located(masks, cameras, settings, hands, times), field, cov, masks, cameras, settings,
                           times, cons)
-        best = alt if _better(alt, best) else best
+        located = _better(alt, best)
+        best = alt if located else best
+    if located and settings.init.restart and best.quality.flag != "good":
+        best = _restarted(best, hands, field, cov, masks, cameras, settings, times, cons)
     late = [c for c in best.quality.disagreeing if c not in dropped]
     if settings.drop_disagreeing and late and len(cameras) - len(late) >= 2:
         # A view the fitted model explains far worse than the others (a mask of another frame
@@ -216,6 +220,17 @@ def _located(masks, cameras, settings, hands, times) -> list:
     out = [(c.model, c.pose) for c in locate(masks, cameras, settings, hands)]
     times["init"] += elapsed_ms(t0)
     return out
+
+
+def _restarted(best: FitResult, hands, field, cov, masks, cameras, settings: FitSettings, times, cons) -> FitResult:
+    """``best`` fitted again from :func:`jaxhand.fit.init.restart_starts` (a flat hand at
+    its own fitted wrist, and moved a finger's width each way): the located starts' palm
+    can be a few mm off, and the fingers' search from it then settles a digit in its
+    neighbour's place. The fit that explains the silhouettes best (:func:`_better`)."""
+    hand = next((h for h in hands if h.side == best.side), hands[0])
+    starts = [(hand, p) for p in restart_starts(best.pose, settings.init.restart_shift_mm)]
+    again = _fit_starts(starts, field, cov, masks, cameras, settings, times, cons)
+    return again if _better(again, best) else best
 
 
 def _fit_starts(starts, field, cov, masks, cameras, settings: FitSettings, times, cons=None) -> FitResult:

@@ -32,7 +32,7 @@ from ..carve import carve
 from ..cpu_options import top_level_jit
 from ..errors import FitError
 from ..field import build_field
-from ..geometry import matrix_to_rotvec, rotation_about
+from ..geometry import matrix_to_rotvec, rotation_about, rotvecs_to_matrices_np
 from ..hand import N_DOF, HandModel
 from .coverage import make_coverage
 from .lm import curl_start, fit_lm, solve
@@ -40,7 +40,7 @@ from .pose import WRIST_R, WRIST_T
 from .quality import Quality, assess
 from .settings import FitSettings, LMSettings
 
-__all__ = ["pca_hypotheses", "start_hypotheses", "refine_starts", "Located", "locate", "init_from_voxels"]
+__all__ = ["pca_hypotheses", "start_hypotheses", "restart_starts", "refine_starts", "Located", "locate", "init_from_voxels"]
 
 #: Centre of the flat hand's volume in the hand frame (mm), for placing the wrist.
 _HAND_CENTROID = np.array([85.0, 8.0, -4.0])
@@ -96,6 +96,27 @@ def start_hypotheses(vm, model: HandModel, *, turns: int = 4, curls=(0.0,)) -> n
             flat = jnp.asarray(_flat_start(rotation_about(x, 2.0 * math.pi * k / turns) @ R0, c, model))
             out += [np.asarray(curl_start(model, flat, float(a))) for a in curls]
     return np.stack(out).astype(np.float32)
+
+
+def restart_starts(pose, shift_mm: float) -> np.ndarray:
+    """The restarts of a fit that is not good (``InitSettings.restart``): a flat hand at
+    the fit's wrist ``pose[:6]`` and, where ``shift_mm`` > 0, at that wrist moved by
+    ``±shift_mm`` along the hand's radial and distal axes (K, 31), K = 1 or 5. A palm a few
+    mm or degrees off can settle the fingers one slot beside their places (a finger drawn
+    where its neighbour is), a minimum that a flat hand at the same wrist falls into again;
+    about a finger's width away the search starts on the other side of it."""
+    pose = np.asarray(pose, np.float32)
+    flat = np.zeros(N_DOF, np.float32)
+    flat[:6] = pose[:6]
+    out = [flat]
+    if shift_mm > 0:
+        R = rotvecs_to_matrices_np(pose[3:6])
+        for axis in (1, 0):  # radial, distal (the columns of the hand frame)
+            for sign in (-1.0, 1.0):
+                p = flat.copy()
+                p[WRIST_T] += (sign * shift_mm * R[:, axis]).astype(np.float32)
+                out.append(p)
+    return np.stack(out)
 
 
 @top_level_jit(static_argnames=("settings",))

@@ -152,15 +152,25 @@ class InitSettings:
     fingers' curl in each orientation's starts (fractions of the flexion limits: open and
     half-closed, so a fist has a start near it); ``steps``: LM steps of each start's short
     solve (wrist free); ``keep``: the best starts (by silhouette IoU, over every side tried)
-    that get the full fit, of which the best explaining fit is kept."""
+    that get the full fit, of which the best explaining fit is kept; ``restart``: a fit
+    from these starts that is not flagged ``good`` is fitted again from a flat hand at its
+    own fitted wrist and, ``restart_shift_mm`` > 0, at that wrist moved by that much along
+    the hand's radial and distal axes (5 more fits; 0: the one), and the fit that explains
+    the silhouettes best is kept (a palm a few mm off can put a finger in its neighbour's
+    place: docs/foreign_hands.md)."""
 
     level: int = 6
     turns: int = 4
     curls: tuple = (0.0, 0.5)
     steps: int = 15
     keep: int = 3
+    restart: bool = True
+    restart_shift_mm: float = 18.0
 
     def __post_init__(self):
+        if not isinstance(self.restart, bool) or not (0.0 <= float(self.restart_shift_mm) <= 100.0):
+            raise FitError(f"InitSettings: restart must be true or false and restart_shift_mm in [0, 100] mm, "
+                           f"got {self.restart!r}, {self.restart_shift_mm!r}")
         if not (1 <= self.level <= 9) or self.turns < 1 or self.steps < 1 or self.keep < 1 or not self.curls:
             raise FitError(f"InitSettings: level must be in 1..9, turns, steps and keep >= 1 and curls not "
                            f"empty, got {self}")
