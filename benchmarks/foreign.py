@@ -16,7 +16,8 @@ by the 4-view rig and (masks) the 3-view rig; poses ``open``, ``mp10``, ``mp30``
 
 Every frame is fitted as a user would: the hand base and the side unknown (``fit_frame``
 with no start pose, ``side="auto"``), level 7, with the default hand model and with a
-profile calibrated from the case's ``open`` frame (``calibrate_shape``, the wrist free).
+profile calibrated from the case's ``open`` frame (``calibrate_shape`` from that frame's
+fit, the wrist free).
 Reported per case and pose: the fingertip error against the hand's own fingertips (mean
 of the five, and the largest), the quality flag and mean silhouette IoU, the side found;
 per hand: the index MP differences ``mp10 - open`` and ``mp30 - open`` against 10° and
@@ -44,8 +45,6 @@ from jaxhand.capture import read_capture  # noqa: E402
 from jaxhand.config import load_config  # noqa: E402
 from jaxhand.files import write_bytes_atomic, write_json_atomic  # noqa: E402
 from jaxhand.fit import FitSettings, ShapeSettings, fit_frame  # noqa: E402
-from jaxhand.fit.init import locate  # noqa: E402
-from jaxhand.fit.api import hands_for  # noqa: E402
 from jaxhand.fit.shape import calibrate_shape  # noqa: E402
 from jaxhand.hand import DOF_INDEX, TIP_NAMES, default_hand, fingertips, mirror_hand  # noqa: E402
 
@@ -78,11 +77,12 @@ def _true_tips(cap, frame) -> np.ndarray:
 
 
 def calibrate(cap, settings: FitSettings):
-    """A profile from the capture's ``open`` frame (side and base found first)."""
+    """A profile from the capture's ``open`` frame, started from that frame's fit with the
+    default model (side and base found, as the CLI's ``--calibrate-shape`` does)."""
     masks = cap.masks("open")
-    start = locate(masks, cap.cameras, settings, hands_for(settings))[0]
-    res = calibrate_shape([masks], cap.cameras, start.pose[None], side=start.model.side, fit_settings=settings,
-                          settings=ShapeSettings(free_wrist=True))
+    start, _ = fit_frame(masks, cap.cameras, None, settings)
+    res = calibrate_shape([masks], cap.cameras, np.asarray(start.pose)[None], side=start.side,
+                          fit_settings=settings, settings=ShapeSettings(free_wrist=True))
     return res.profile
 
 

@@ -366,3 +366,19 @@ def test_cli_calibrate_then_fit_with_the_profile(tmp_path, calibrated, capsys):
                  "--hand", str(tmp_path / "cal" / "hand_profile.json"), "--out", str(tmp_path / "fit")]) == 0
     doc = json.loads((tmp_path / "fit" / "000000.json").read_text())
     assert doc["errors"]["mean_deg"] < 3.0
+
+
+def test_cli_calibrate_a_capture_without_a_start(tmp_path, calibrated, capsys):
+    """``--calibrate-shape`` on a capture without ``--init``: the frame is fitted first
+    (base and side found, the fit restarted where not good), the shape is solved from
+    that fit, and the profile has the hand's length."""
+    from jaxhand.fit.__main__ import main
+    from jaxhand.sim import simulate_capture
+
+    true = calibrated["large"][0]
+    cap = simulate_capture(tmp_path / "big", pose="flat", model=true)
+    assert main(["--capture", str(cap), "--level", str(LEVEL), "--calibrate-shape", "--quiet",
+                 "--out", str(tmp_path / "cal")]) == 0
+    prof = load_profile(tmp_path / "cal" / "hand_profile.json")
+    assert prof.side == "right"
+    assert hand_dims(prof.model())["hand_length"] == pytest.approx(hand_dims(true)["hand_length"], rel=LENGTH_TOL)

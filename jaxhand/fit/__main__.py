@@ -274,6 +274,20 @@ def _start_pose(args, job: _Job, masks):
     return best.model, best.pose
 
 
+def _calibration_start(args, job: _Job, masks):
+    """The shape calibration's start for one frame: ``--init`` or the scene's base as
+    they are; on a capture without ``--init``, the frame fitted with the template
+    (:func:`fit_frame`: located, and restarted where not good). A located start alone can
+    hold a finger in its neighbour's place, and the shape solve then bends the hand to
+    that (a procedural hand of the foreign benchmark: 36.6 mm after calibration from the
+    located start, 6.1 mm from the fitted one)."""
+    if job.init is not None or not args.capture:
+        return _start_pose(args, job, masks)
+    res, _ = fit_frame(masks, job.cams, None, job.fs, model=job.model)
+    hands = hands_for(job.fs, job.model)
+    return next((h for h in hands if h.side == res.side), hands[0]), np.asarray(res.pose)
+
+
 def _run_frames(args, job: _Job) -> int:
     model, cams, fs, out = job.model, job.cams, job.fs, job.out
     bar = tqdm(total=len(job.frames), unit="frame") if len(job.frames) > 3 and not args.quiet else None
@@ -395,7 +409,7 @@ def _run_calibrate(args, job: _Job) -> int:
         m, t, _ = job.load(fr)
         masks.append(m)
         truths.append(t)
-        model, pose = _start_pose(args, job, m)
+        model, pose = _calibration_start(args, job, m)
         starts.append(pose)
     res = calibrate_shape(masks, job.cams, np.stack(starts), side=model.side, fit_settings=job.fs,
                           center=job.fs.center,
