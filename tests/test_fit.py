@@ -359,22 +359,18 @@ def test_config_nested_arrays_and_unknown_keys(tmp_path):
     lm = load_config(p).fit.lm
     assert lm.starts == ((0.0, 0.0), (0.5, 0.25)) and lm.refine == ()
     hash(lm)
-    p.write_text('[lm]\nstart_step = 3\n')
-    with pytest.raises(ConfigError, match="start_steps"):
-        load_config(p)
-    p.write_text('[lm]\nstarts = [[0.0, 0.0, 1.0]]\n')
-    with pytest.raises(JaxhandError, match="pair"):
-        load_config(p)
+    # refused: a misspelt key (the closest named), a bad value; the [init] table alike
+    for text, err, match in (('[lm]\nstart_step = 3\n', ConfigError, "start_steps"),
+                             ('[lm]\nstarts = [[0.0, 0.0, 1.0]]\n', JaxhandError, "pair"),
+                             ('[init]\nrestart_shift = 10\n', ConfigError, "restart_shift_mm"),
+                             ('[init]\nrestart_shift_mm = -1\n', ConfigError, "restart_shift_mm")):
+        p.write_text(text)
+        with pytest.raises(err, match=match):
+            load_config(p)
     # the global initialisation's table, its restart among it
     p.write_text('[init]\nrestart = false\nkeep = 2\n')
     ini = load_config(p).fit.init
     assert ini.restart is False and ini.keep == 2 and ini.restart_shift_mm == 18.0
-    p.write_text('[init]\nrestart_shift = 10\n')
-    with pytest.raises(ConfigError, match="restart_shift_mm"):
-        load_config(p)
-    p.write_text('[init]\nrestart_shift_mm = -1\n')
-    with pytest.raises(ConfigError, match="restart_shift_mm"):
-        load_config(p)
     assert load_config().fit == FitSettings()  # configs/default.toml holds the defaults
     # the shipped configs load (configs/fast.toml: the benchmark's "lm-4starts" search)
     from pathlib import Path
