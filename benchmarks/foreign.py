@@ -16,8 +16,8 @@ by the 4-view rig and (masks) the 3-view rig; poses ``open``, ``mp10``, ``mp30``
 
 Every frame is fitted as a user would: the hand base and the side unknown (``fit_frame``
 with no start pose, ``side="auto"``), level 7, with the default hand model and with a
-profile calibrated from the case's ``open`` frame (``calibrate_shape`` from that frame's
-fit, the wrist free).
+profile calibrated from the case's ``open`` frame (``calibrate_from_starts``: from that
+frame's fit and from its located start, the wrist free; the better explaining profile).
 Reported per case and pose: the fingertip error against the hand's own fingertips (mean
 of the five, and the largest), the quality flag and mean silhouette IoU, the side found;
 per hand: the index MP differences ``mp10 - open`` and ``mp30 - open`` against 10° and
@@ -45,7 +45,9 @@ from jaxhand.capture import read_capture  # noqa: E402
 from jaxhand.config import load_config  # noqa: E402
 from jaxhand.files import write_bytes_atomic, write_json_atomic  # noqa: E402
 from jaxhand.fit import FitSettings, ShapeSettings, fit_frame  # noqa: E402
-from jaxhand.fit.shape import calibrate_shape  # noqa: E402
+from jaxhand.fit.api import hands_for  # noqa: E402
+from jaxhand.fit.init import locate  # noqa: E402
+from jaxhand.fit.shape import calibrate_from_starts  # noqa: E402
 from jaxhand.hand import DOF_INDEX, TIP_NAMES, default_hand, fingertips, mirror_hand  # noqa: E402
 
 PROCEDURAL = ("procedural0-right", "procedural1-left", "procedural2-right", "procedural3-left",
@@ -77,12 +79,15 @@ def _true_tips(cap, frame) -> np.ndarray:
 
 
 def calibrate(cap, settings: FitSettings):
-    """A profile from the capture's ``open`` frame, started from that frame's fit with the
-    default model (side and base found, as the CLI's ``--calibrate-shape`` does)."""
+    """A profile from the capture's ``open`` frame, as the CLI's ``--calibrate-shape``
+    makes it: from that frame's fit with the default model and from its located start
+    (side and base found), the one whose poses explain the silhouettes better."""
     masks = cap.masks("open")
-    start, _ = fit_frame(masks, cap.cameras, None, settings)
-    res = calibrate_shape([masks], cap.cameras, np.asarray(start.pose)[None], side=start.side,
-                          fit_settings=settings, settings=ShapeSettings(free_wrist=True))
+    fit, _ = fit_frame(masks, cap.cameras, None, settings)
+    loc = locate(masks, cap.cameras, settings, hands_for(settings))[0]
+    res = calibrate_from_starts([masks], cap.cameras, [(fit.side, np.asarray(fit.pose)[None]),
+                                                       (loc.model.side, loc.pose[None])],
+                                fit_settings=settings, settings=ShapeSettings(free_wrist=True))
     return res.profile
 
 

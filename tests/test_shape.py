@@ -382,3 +382,34 @@ def test_cli_calibrate_a_capture_without_a_start(tmp_path, calibrated, capsys):
     prof = load_profile(tmp_path / "cal" / "hand_profile.json")
     assert prof.side == "right"
     assert hand_dims(prof.model())["hand_length"] == pytest.approx(hand_dims(true)["hand_length"], rel=LENGTH_TOL)
+
+
+def test_calibrate_from_starts_keeps_the_better_explaining_start(cams4, monkeypatch):
+    """Of several start sets the calibration keeps the one whose poses explain the masks
+    better (a start set seen before is not solved again); when every calibration fails,
+    the error is raised. The shape solve itself is stood in for by one that keeps its
+    start poses, so that what is tested is the choice."""
+    import types
+    import jaxhand.fit.shape as S
+    hand = default_hand()
+    p = named_pose("paper-mp10")
+    masks = [np.asarray(render_silhouettes(hand, p, cams4))]
+    wrong = np.array(p)
+    wrong[6:] = np.asarray(hand.upper)[6:]  # every finger curled: explains the open hand badly
+    calls = []
+
+    def solve(masks_list, cameras, P, side, **kw):
+        calls.append(side)
+        return types.SimpleNamespace(model=hand, poses=np.asarray(P), side=side)
+
+    monkeypatch.setattr(S, "calibrate_shape", solve)
+    got = S.calibrate_from_starts(masks, cams4, [("right", wrong[None]), ("right", np.array(p)[None]),
+                                                 ("right", wrong[None])])
+    assert np.allclose(got.poses[0], p) and calls == ["right", "right"]
+
+    def fails(*a, **kw):
+        raise FitError("calibrate_shape: the estimated shape is not plausible")
+
+    monkeypatch.setattr(S, "calibrate_shape", fails)
+    with pytest.raises(FitError, match="not plausible"):
+        S.calibrate_from_starts(masks, cams4, [("right", np.array(p)[None])])

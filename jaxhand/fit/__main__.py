@@ -43,7 +43,7 @@ from .quality import assess
 from .pose import FINGER_DOFS
 from .result import pose_errors
 from .settings import METHODS, OBJECTIVES, SEGMENT_MODES, SIDES, TrackSettings
-from .shape import ShapeSettings, calibrate_shape, describe
+from .shape import ShapeSettings, calibrate_from_starts, describe
 from .track import track
 
 
@@ -279,8 +279,7 @@ def _calibration_start(args, job: _Job, masks):
     they are; on a capture without ``--init``, the frame fitted with the template
     (:func:`fit_frame`: located, and restarted where not good). A located start alone can
     hold a finger in its neighbour's place, and the shape solve then bends the hand to
-    that (a procedural hand of the foreign benchmark: 36.6 mm after calibration from the
-    located start, 6.1 mm from the fitted one)."""
+    that; :func:`_run_calibrate` solves from both and keeps the better explaining."""
     if job.init is not None or not args.capture:
         return _start_pose(args, job, masks)
     res, _ = fit_frame(masks, job.cams, None, job.fs, model=job.model)
@@ -404,17 +403,21 @@ def _write_tracked_profile(args, job: _Job, shape, results) -> int:
 def _run_calibrate(args, job: _Job) -> int:
     if args.track:  # calibration inside tracking
         return _run_track(args, job)
-    masks, truths, starts = [], [], []
+    masks, truths, fitted, located = [], [], [], []
     for fr in job.frames:
         m, t, _ = job.load(fr)
         masks.append(m)
         truths.append(t)
-        model, pose = _calibration_start(args, job, m)
-        starts.append(pose)
-    res = calibrate_shape(masks, job.cams, np.stack(starts), side=model.side, fit_settings=job.fs,
-                          center=job.fs.center,
-                          settings=ShapeSettings(segments=args.segments, free_wrist=not job.known_base),
-                          notes={"capture": str(args.capture or "built-in scene"), "frame_names": list(job.frames)})
+        fitted.append(_calibration_start(args, job, m))
+        located.append(_start_pose(args, job, m) if args.capture and job.init is None else fitted[-1])
+    # From the frames' fits and from their located starts: the profile that explains the
+    # silhouettes better (the two starts fail on different hands: docs/foreign_hands.md).
+    res = calibrate_from_starts(masks, job.cams, [(st[-1][0].side, np.stack([p for _, p in st]))
+                                                  for st in (fitted, located)],
+                                fit_settings=job.fs, center=job.fs.center,
+                                settings=ShapeSettings(segments=args.segments, free_wrist=not job.known_base),
+                                notes={"capture": str(args.capture or "built-in scene"),
+                                       "frame_names": list(job.frames)})
     path = save_profile(job.out / "hand_profile.json", res.profile)
     if not args.quiet:
         for line in describe(res):

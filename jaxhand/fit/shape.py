@@ -62,7 +62,7 @@ from .pose import check_pose, free_dofs
 from .objective import coupling_term, limit_term, prior_term
 from .settings import SEGMENT_MODES, FitSettings, ShapeSettings
 
-__all__ = ["ShapeSettings", "ShapeResult", "calibrate_shape", "shape_groups", "describe", "SEGMENT_MODES"]
+__all__ = ["ShapeSettings", "ShapeResult", "calibrate_shape", "calibrate_from_starts", "shape_groups", "describe", "SEGMENT_MODES"]
 
 #: Every ``_STRIDE``-th vertex is a candidate nearest vertex of a contour sample.
 _STRIDE = 1
@@ -382,6 +382,35 @@ def _stage_masks(s: ShapeSettings, n_groups: int) -> list[np.ndarray]:
     k = 2 + n_groups + _N_OFFSETS
     full = np.r_[1.0, width, np.ones(n_groups), offsets].astype(np.float32)
     return [np.zeros(k, np.float32), np.r_[1.0, width, np.zeros(k - 2)].astype(np.float32)] + [full] * s.rounds
+
+
+def calibrate_from_starts(masks_list: Sequence, cameras: Sequence[Camera], candidates, **kw) -> ShapeResult:
+    """:func:`calibrate_shape` from each of several start sets ``candidates`` (``[(side,
+    init_poses (F, 31)), ...]``, e.g. the frames' fits and their located starts; a set
+    equal to an earlier one is skipped), keeping the result whose fitted poses explain the
+    masks best (mean silhouette IoU over the frames, :func:`jaxhand.fit.quality.assess`).
+    A start that holds a finger in its neighbour's place bends the shape to it, and which
+    start does so differs from hand to hand (docs/foreign_hands.md). ``kw``: passed to
+    :func:`calibrate_shape` (not ``side``). A start set whose calibration fails is passed
+    over; when every one fails, the last error is raised."""
+    from .quality import assess
+    best, best_score, error, seen = None, -1.0, None, []
+    for side, P in candidates:
+        P = np.asarray(P, np.float64)
+        if any(side == s0 and P.shape == p0.shape and np.allclose(P, p0) for s0, p0 in seen):
+            continue
+        seen.append((side, P))
+        try:
+            res = calibrate_shape(masks_list, cameras, P, side=side, **kw)
+        except FitError as e:
+            error = e
+            continue
+        score = float(np.mean([assess(res.model, p, m, cameras).iou_mean for p, m in zip(res.poses, masks_list)]))
+        if score > best_score:
+            best, best_score = res, score
+    if best is None:
+        raise error if error is not None else FitError("calibrate_from_starts: no start set given")
+    return best
 
 
 def _refit_poses(masks_list, cameras, poses, params: ShapeParams, template, fit_settings, free_wrist):
