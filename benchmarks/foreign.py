@@ -45,9 +45,7 @@ from jaxhand.capture import read_capture  # noqa: E402
 from jaxhand.config import load_config  # noqa: E402
 from jaxhand.files import write_bytes_atomic, write_json_atomic  # noqa: E402
 from jaxhand.fit import FitSettings, ShapeSettings, fit_frame  # noqa: E402
-from jaxhand.fit.api import hands_for  # noqa: E402
-from jaxhand.fit.init import locate  # noqa: E402
-from jaxhand.fit.shape import calibrate_from_starts  # noqa: E402
+from jaxhand.fit.shape import calibrate_from_starts, unknown_base_starts  # noqa: E402
 from jaxhand.hand import DOF_INDEX, TIP_NAMES, default_hand, fingertips, mirror_hand  # noqa: E402
 
 PROCEDURAL = ("procedural0-right", "procedural1-left", "procedural2-right", "procedural3-left",
@@ -82,11 +80,8 @@ def calibrate(cap, settings: FitSettings):
     """A profile from the capture's ``open`` frame, as the CLI's ``--calibrate-shape``
     makes it: from that frame's fit with the default model and from its located start
     (side and base found), the one whose poses explain the silhouettes better."""
-    masks = cap.masks("open")
-    fit, _ = fit_frame(masks, cap.cameras, None, settings)
-    loc = locate(masks, cap.cameras, settings, hands_for(settings))[0]
-    res = calibrate_from_starts([masks], cap.cameras, [(fit.side, np.asarray(fit.pose)[None]),
-                                                       (loc.model.side, loc.pose[None])],
+    masks = [cap.masks("open")]
+    res = calibrate_from_starts(masks, cap.cameras, unknown_base_starts(masks, cap.cameras, settings),
                                 fit_settings=settings, settings=ShapeSettings(free_wrist=True))
     return res.profile
 

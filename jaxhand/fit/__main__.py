@@ -43,7 +43,7 @@ from .quality import assess
 from .pose import FINGER_DOFS
 from .result import pose_errors
 from .settings import METHODS, OBJECTIVES, SEGMENT_MODES, SIDES, TrackSettings
-from .shape import ShapeSettings, calibrate_from_starts, describe
+from .shape import ShapeSettings, calibrate_from_starts, describe, unknown_base_starts
 from .track import track
 
 
@@ -274,19 +274,6 @@ def _start_pose(args, job: _Job, masks):
     return best.model, best.pose
 
 
-def _calibration_start(args, job: _Job, masks):
-    """The shape calibration's start for one frame: ``--init`` or the scene's base as
-    they are; on a capture without ``--init``, the frame fitted with the template
-    (:func:`fit_frame`: located, and restarted where not good). A located start alone can
-    hold a finger in its neighbour's place, and the shape solve then bends the hand to
-    that; :func:`_run_calibrate` solves from both and keeps the better explaining."""
-    if job.init is not None or not args.capture:
-        return _start_pose(args, job, masks)
-    res, _ = fit_frame(masks, job.cams, None, job.fs, model=job.model)
-    hands = hands_for(job.fs, job.model)
-    return next((h for h in hands if h.side == res.side), hands[0]), np.asarray(res.pose)
-
-
 def _run_frames(args, job: _Job) -> int:
     model, cams, fs, out = job.model, job.cams, job.fs, job.out
     bar = tqdm(total=len(job.frames), unit="frame") if len(job.frames) > 3 and not args.quiet else None
@@ -403,18 +390,20 @@ def _write_tracked_profile(args, job: _Job, shape, results) -> int:
 def _run_calibrate(args, job: _Job) -> int:
     if args.track:  # calibration inside tracking
         return _run_track(args, job)
-    masks, truths, fitted, located = [], [], [], []
+    masks, truths = [], []
     for fr in job.frames:
         m, t, _ = job.load(fr)
         masks.append(m)
         truths.append(t)
-        fitted.append(_calibration_start(args, job, m))
-        located.append(_start_pose(args, job, m) if args.capture and job.init is None else fitted[-1])
-    # From the frames' fits and from their located starts: the profile that explains the
-    # silhouettes better (the two starts fail on different hands: docs/foreign_hands.md).
-    res = calibrate_from_starts(masks, job.cams, [(st[-1][0].side, np.stack([p for _, p in st]))
-                                                  for st in (fitted, located)],
-                                fit_settings=job.fs, center=job.fs.center,
+    if args.capture and job.init is None:
+        # The base unknown: from the frames' fits and from their located starts, the profile
+        # that explains the silhouettes better (the two fail on different hands:
+        # docs/foreign_hands.md).
+        candidates = unknown_base_starts(masks, job.cams, job.fs, job.model)
+    else:
+        starts = [_start_pose(args, job, m) for m in masks]
+        candidates = [(starts[-1][0].side, np.stack([p for _, p in starts]))]
+    res = calibrate_from_starts(masks, job.cams, candidates, fit_settings=job.fs, center=job.fs.center,
                                 settings=ShapeSettings(segments=args.segments, free_wrist=not job.known_base),
                                 notes={"capture": str(args.capture or "built-in scene"),
                                        "frame_names": list(job.frames)})

@@ -40,7 +40,8 @@ from .pose import WRIST_R, WRIST_T
 from .quality import Quality, assess
 from .settings import FitSettings, LMSettings
 
-__all__ = ["pca_hypotheses", "start_hypotheses", "restart_starts", "refine_starts", "Located", "locate", "init_from_voxels"]
+__all__ = ["pca_hypotheses", "start_hypotheses", "restart_starts", "refine_starts", "Located", "locate",
+           "init_from_voxels"]
 
 #: Centre of the flat hand's volume in the hand frame (mm), for placing the wrist.
 _HAND_CENTROID = np.array([85.0, 8.0, -4.0])
@@ -107,10 +108,10 @@ def restart_starts(pose, shift_mm: float) -> np.ndarray:
     about a finger's width away the search starts on the other side of it."""
     pose = np.asarray(pose, np.float32)
     flat = np.zeros(N_DOF, np.float32)
-    flat[:6] = pose[:6]
+    flat[WRIST_T], flat[WRIST_R] = pose[WRIST_T], pose[WRIST_R]
     out = [flat]
     if shift_mm > 0:
-        R = rotvecs_to_matrices_np(pose[3:6])
+        R = rotvecs_to_matrices_np(pose[WRIST_R])
         for axis in (1, 0):  # radial, distal (the columns of the hand frame)
             for sign in (-1.0, 1.0):
                 p = flat.copy()

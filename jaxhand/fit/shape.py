@@ -56,13 +56,15 @@ from ..camera import Camera, project
 from ..errors import FitError
 from ..hand import FINGERS, N_DOF, HandModel, default_hand, skin
 from ..hand.profile import LENGTH_BONES, N_LENGTH, THUMB_AXES, HandProfile, ShapeParams, hand_dims, reshape
-from .api import fit_frame
+from .api import fit_frame, hands_for
+from .init import locate
 from .coverage import contour_samples, mm_per_px, outside_distance_image, stack_cameras
 from .pose import check_pose, free_dofs
 from .objective import coupling_term, limit_term, prior_term
 from .settings import SEGMENT_MODES, FitSettings, ShapeSettings
 
-__all__ = ["ShapeSettings", "ShapeResult", "calibrate_shape", "calibrate_from_starts", "shape_groups", "describe", "SEGMENT_MODES"]
+__all__ = ["ShapeSettings", "ShapeResult", "calibrate_shape", "calibrate_from_starts", "unknown_base_starts",
+           "shape_groups", "describe", "SEGMENT_MODES"]
 
 #: Every ``_STRIDE``-th vertex is a candidate nearest vertex of a contour sample.
 _STRIDE = 1
@@ -382,6 +384,20 @@ def _stage_masks(s: ShapeSettings, n_groups: int) -> list[np.ndarray]:
     k = 2 + n_groups + _N_OFFSETS
     full = np.r_[1.0, width, np.ones(n_groups), offsets].astype(np.float32)
     return [np.zeros(k, np.float32), np.r_[1.0, width, np.zeros(k - 2)].astype(np.float32)] + [full] * s.rounds
+
+
+def unknown_base_starts(masks_list: Sequence, cameras: Sequence[Camera], fit_settings: FitSettings,
+                        model: HandModel | None = None) -> list:
+    """The start sets of :func:`calibrate_from_starts` for frames whose hand base is
+    unknown, each ``(side, poses (F, 31))``: the frames' fits with ``model`` (default: the
+    default hand; :func:`jaxhand.fit.fit_frame`: located, restarted where not good) and
+    their located starts (:func:`jaxhand.fit.init.locate`). The side of a set is its last
+    frame's."""
+    hands = hands_for(fit_settings, model)
+    fits = [fit_frame(m, cameras, None, fit_settings, model=model)[0] for m in masks_list]
+    found = [locate(m, cameras, fit_settings, hands)[0] for m in masks_list]
+    return [(fits[-1].side, np.stack([np.asarray(r.pose) for r in fits])),
+            (found[-1].model.side, np.stack([np.asarray(c.pose) for c in found]))]
 
 
 def calibrate_from_starts(masks_list: Sequence, cameras: Sequence[Camera], candidates, **kw) -> ShapeResult:
