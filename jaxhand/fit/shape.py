@@ -60,6 +60,7 @@ from .api import fit_frame, hands_for
 from .init import locate
 from .coverage import contour_samples, mm_per_px, outside_distance_image, stack_cameras
 from .pose import check_pose, free_dofs
+from .quality import assess
 from .objective import coupling_term, limit_term, prior_term
 from .settings import SEGMENT_MODES, FitSettings, ShapeSettings
 
@@ -409,7 +410,6 @@ def calibrate_from_starts(masks_list: Sequence, cameras: Sequence[Camera], candi
     start does so differs from hand to hand (docs/foreign_hands.md). ``kw``: passed to
     :func:`calibrate_shape` (not ``side``). A start set whose calibration fails is passed
     over; when every one fails, the last error is raised."""
-    from .quality import assess
     best, best_score, error, seen = None, -1.0, None, []
     for side, P in candidates:
         P = np.asarray(P, np.float64)
