@@ -43,6 +43,7 @@ import robot_hands as RH  # noqa: E402
 
 from jaxhand.capture import read_capture  # noqa: E402
 from jaxhand.config import load_config  # noqa: E402
+from jaxhand.errors import FitError  # noqa: E402
 from jaxhand.files import write_bytes_atomic, write_json_atomic  # noqa: E402
 from jaxhand.fit import FitSettings, ShapeSettings, fit_frame  # noqa: E402
 from jaxhand.fit.shape import calibrate_from_starts, unknown_base_starts  # noqa: E402
@@ -79,11 +80,16 @@ def _true_tips(cap, frame) -> np.ndarray:
 def calibrate(cap, settings: FitSettings):
     """A profile from the capture's ``open`` frame, as the CLI's ``--calibrate-shape``
     makes it: from that frame's fit with the default model and from its located start
-    (side and base found), the one whose poses explain the silhouettes better."""
+    (side and base found), the one whose poses explain the silhouettes better. Returns
+    ``(profile, None)``, or ``(None, message)`` where the calibration refused every start
+    (the CLI's error): a user then goes on with the default model."""
     masks = [cap.masks("open")]
-    res = calibrate_from_starts(masks, cap.cameras, unknown_base_starts(masks, cap.cameras, settings),
-                                fit_settings=settings, settings=ShapeSettings(free_wrist=True))
-    return res.profile
+    try:
+        res = calibrate_from_starts(masks, cap.cameras, unknown_base_starts(masks, cap.cameras, settings),
+                                    fit_settings=settings, settings=ShapeSettings(free_wrist=True))
+    except FitError as e:
+        return None, str(e)
+    return res.profile, None
 
 
 def fit_capture(cap, settings: FitSettings, model=None) -> dict:
@@ -111,11 +117,15 @@ def run_case(case, root: Path, level: int, base: FitSettings | None = None) -> d
     fs = dataclasses.replace(base, level=level, side="auto")
     t0 = time.perf_counter()
     default = fit_capture(cap, fs)
-    profile = calibrate(cap, fs)
-    calibrated = fit_capture(cap, dataclasses.replace(base, level=level), model=profile.model())
+    profile, failed = calibrate(cap, fs)
+    # A refused calibration leaves the user with the default model: its fits stand in the
+    # calibrated column, and the case says so (``calibration_failed``).
+    calibrated = default if profile is None else fit_capture(cap, dataclasses.replace(base, level=level),
+                                                             model=profile.model())
     return {"case": case.name, "hand": case.hand, "kind": case.kind, "rig": case.rig, "side": case.side,
             "default": default, "calibrated": calibrated, "seconds": round(time.perf_counter() - t0, 1),
-            "profile": {"scale": profile.scale, "palm_width": profile.palm_width}}
+            "profile": None if profile is None else {"scale": profile.scale, "palm_width": profile.palm_width},
+            "calibration_failed": failed}
 
 
 def _mp_diffs(rows) -> tuple:
@@ -131,11 +141,13 @@ def table(results) -> str:
     for r in results:
         for which in ("default", "calibrated"):
             rows = r[which]
+            label = "calibrated (refused: default model)" if which == "calibrated" and r.get("calibration_failed") \
+                else which
             tips = [v["tip_mean"] for v in rows.values()]
             flags = [v["flag"] for v in rows.values()]
             sides = sum(v["side"] == r["side"] for v in rows.values())
             d10, d30 = _mp_diffs(rows)
-            lines.append(f"| {r['case']} | {which} | {np.mean(tips):.1f} | {rows['fist']['tip_mean']:.1f} | "
+            lines.append(f"| {r['case']} | {label} | {np.mean(tips):.1f} | {rows['fist']['tip_mean']:.1f} | "
                          f"{max(v['tip_max'] for v in rows.values()):.1f} | "
                          f"{flags.count('good')}/{flags.count('doubtful')}/{flags.count('failed')} | "
                          f"{sides}/{len(rows)} | {d10:.1f} / {d30:.1f} |")
@@ -158,6 +170,9 @@ def summary(results) -> str:
            f"(|err| max {np.abs(d[:, 0] - 10).max() if len(d) else float('nan'):.1f}, target 2), "
            f"30° -> {np.mean(d[:, 1]) if len(d) else float('nan'):.1f}° "
            f"(|err| max {np.abs(d[:, 1] - 30).max() if len(d) else float('nan'):.1f}, target 3)"]
+    refused = [r["case"] for r in results if r.get("calibration_failed")]
+    if refused:
+        out.append(f"calibration refused (the default model's fits stand in): {', '.join(refused)}")
     col = {r["hand"]: r for r in pick("color", "4view")}
     if col:
         diff = [abs(np.mean([v["tip_mean"] for v in col[r["hand"]]["calibrated"].values()])
@@ -197,7 +212,8 @@ def main(argv=None) -> int:
         c = r["calibrated"]
         print(f"{case.name:34s} default {np.mean([v['tip_mean'] for v in r['default'].values()]):5.1f} mm  "
               f"calibrated {np.mean([v['tip_mean'] for v in c.values()]):5.1f} mm  "
-              f"flags {[v['flag'][0] for v in c.values()]}  ({r['seconds']:.0f} s)", flush=True)
+              f"flags {[v['flag'][0] for v in c.values()]}  ({r['seconds']:.0f} s)"
+              + (f"  calibration refused: {r['calibration_failed']}" if r["calibration_failed"] else ""), flush=True)
         write_json_atomic(root / "results.json", {"level": a.level, "cases": results})
     text = table(results) + "\n\n" + summary(results) + "\n"
     write_bytes_atomic(root / "table.md", text.encode())
