@@ -171,3 +171,30 @@ def test_a_located_fit_that_is_not_good_is_fitted_again_from_its_own_wrist(cams,
     monkeypatch.setattr(api, "_located", lambda masks, cameras, settings, hands, times: [(hands[0], p)])
     res2, _ = fit_frame(masks, cams, None, fs, model=hand)
     assert res2.quality.flag == "good" and len(calls) == 1  # good from the start: no second fit
+
+
+def test_benchmark_case_goes_on_when_the_calibration_is_refused(tmp_path, monkeypatch):
+    """A case whose calibration refuses every start (jaxhand's FitError, as the CLI's
+    --calibrate-shape gives it) is recorded, not a crash of the whole benchmark: the
+    default model's fits stand in the calibrated column, the case says why, and the table
+    and the summary name it."""
+    from jaxhand.errors import FitError
+
+    rows = {fr: {"tip_mean": 5.0, "tip_max": 9.0, "tips": [5.0] * 5, "flag": "doubtful", "iou": 0.8,
+                 "side": "right", "index_mp_deg": d, "ms": 1.0}
+            for fr, d in (("open", 0.0), ("mp10", 10.0), ("mp30", 30.0), ("fist", 80.0))}
+
+    def refuse(*a, **k):
+        raise FitError("calibrate_shape: the estimated shape is not plausible (stand-in)")
+
+    monkeypatch.setattr(FC, "write_case", lambda case, root: tmp_path)
+    monkeypatch.setattr(FB, "read_capture", lambda path: type("Cap", (), {"masks": lambda self, fr: None,
+                                                                        "cameras": []})())
+    monkeypatch.setattr(FB, "unknown_base_starts", lambda *a, **k: [])
+    monkeypatch.setattr(FB, "calibrate_from_starts", refuse)
+    monkeypatch.setattr(FB, "fit_capture", lambda cap, settings, model=None: rows)
+    r = FB.run_case(FC.Case("procedural0-right", "masks", "4view"), tmp_path, 7)
+    assert "not plausible" in r["calibration_failed"] and r["profile"] is None
+    assert r["calibrated"] == r["default"]
+    assert "calibrated (refused: default model)" in FB.table([r])
+    assert "calibration refused" in FB.summary([r]) and r["case"] in FB.summary([r])
