@@ -22,10 +22,12 @@ import procedural_hands as PH  # noqa: E402
 
 from jaxhand.camera import rig  # noqa: E402
 from jaxhand.capture import read_capture, write_capture  # noqa: E402
+from jaxhand.errors import FitError  # noqa: E402
 from jaxhand.fit import FitSettings, LMSettings, fit_frame  # noqa: E402
+from jaxhand.fit.settings import QualityThresholds  # noqa: E402
 from jaxhand.fit.quality import QUALITY_FLAGS, assess  # noqa: E402
 from jaxhand.geometry import matrix_to_rotvec, rotvecs_to_matrices_np  # noqa: E402
-from jaxhand.hand import default_hand, fingertips  # noqa: E402
+from jaxhand.hand import DOF_INDEX, default_hand, fingertips  # noqa: E402
 from jaxhand.sim import base_pose, make_truth, named_pose, render_silhouettes  # noqa: E402
 
 
@@ -62,6 +64,31 @@ def test_quality_flags_the_truth_good_and_a_flip_or_mirror_failed(cams):
     assert assess(hand, np.full(31, np.nan), masks, cams, ok=False).flag == "failed"
     d = q.to_dict()
     assert d["flag"] in QUALITY_FLAGS and set(d["views"]) == {c.name for c in cams}
+
+
+def test_quality_flags_a_finger_left_out_that_the_fractions_pass(cams):
+    """A fit with the little finger curled into the palm where the masks show it spread
+    covers nearly all of every mask (the fractions and the IoU pass it as good), but the
+    finger's outline is left unexplained over more than 22 mm in two views: doubtful, with
+    the depth in the reason. The truth stays good, and so does a forearm in the masks that
+    runs on beyond the model's stub (nearer the stub than the hand: not the hand's
+    business)."""
+    hand = default_hand()
+    p = named_pose("spread")
+    masks = render_silhouettes(hand, p, cams, forearm=420.0)
+    truth = assess(hand, p, masks, cams)
+    assert truth.flag == "good" and max(v.unexplained_mm for v in truth.views) < 5.0
+    curled = np.array(p)
+    for j, deg in (("mp_flex", 90), ("pip_flex", 90), ("dip_flex", 60)):
+        curled[DOF_INDEX[f"little_{j}"]] = np.radians(deg)
+    lenient = QualityThresholds(doubtful_unexplained_mm=1e6)
+    assert assess(hand, curled, masks, cams, thresholds=lenient).flag == "good"  # what the fractions say
+    q = assess(hand, curled, masks, cams)
+    deep = sorted(v.unexplained_mm for v in q.views)
+    assert q.flag == "doubtful" and deep[-2] > 22.0 and any("mm deep unexplained" in r for r in q.reasons)
+    assert q.to_dict()["unexplained_mm_max"] == round(deep[-1], 1)
+    with pytest.raises(FitError):
+        QualityThresholds(doubtful_unexplained_mm=0.0)
 
 
 def test_side_left_fits_a_left_hand(cams, tmp_path):

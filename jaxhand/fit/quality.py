@@ -2,17 +2,21 @@
 
 Per view, the posed model is rendered (:func:`jaxhand.render.rasterize`) and
 compared with the mask: ``iou`` (intersection over union), ``unexplained`` (the fraction of
-the mask the model leaves uncovered) and ``excess`` (the fraction of the model's silhouette
-outside the mask). A forearm in the masks is not the hand's business: the pixels the
-model's forearm stub covers (:mod:`jaxhand.hand.forearm`, rigid with the wrist) are left
-out of all three. The frame's ``flag`` is
+the mask the model leaves uncovered), ``excess`` (the fraction of the model's silhouette
+outside the mask) and ``unexplained_mm`` (how far the mask reaches beyond the model: the
+depth of its largest uncovered part, in mm at the hand; a finger the fit left out or
+curled away leaves a part as long as that finger, which the fractions hardly show). A
+forearm in the masks is not the hand's business: the pixels the model's forearm stub
+covers (:mod:`jaxhand.hand.forearm`, rigid with the wrist) are left out of all four. The frame's ``flag`` is
 
 * ``failed``: the fit ended in NaN, some view's IoU is below ``failed_iou`` or some view
   leaves more than ``failed_unexplained`` of its mask unexplained (a flipped, mirrored or
   lost hand: the silhouettes are not explained);
 * ``doubtful``: the mean IoU is below ``good_iou``, or some view leaves more than
-  ``doubtful_unexplained`` of its mask unexplained or has an IoU below ``doubtful_iou``
-  (a finger or a view the model does not explain);
+  ``doubtful_unexplained`` of its mask unexplained or has an IoU below ``doubtful_iou``,
+  or two views (every view, with fewer) leave a part of their masks deeper than
+  ``doubtful_unexplained_mm`` unexplained (a finger or a view the model does not explain:
+  one view alone may see a part of a foreign hand's palm that the model lacks);
 * ``good`` otherwise.
 
 The thresholds (:class:`jaxhand.fit.settings.QualityThresholds`) are measured on the foreign-hand benchmark
@@ -54,6 +58,7 @@ class ViewAgreement:
     iou: float
     unexplained: float
     excess: float
+    unexplained_mm: float = 0.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,8 +83,10 @@ class Quality:
         return {"flag": self.flag, "iou_mean": round(self.iou_mean, 4), "iou_min": round(self.iou_min, 4),
                 "unexplained_max": round(max((v.unexplained for v in self.views), default=1.0), 4),
                 "reasons": list(self.reasons), "disagreeing_views": list(self.disagreeing),
+                "unexplained_mm_max": round(max((v.unexplained_mm for v in self.views), default=0.0), 1),
                 "views": {v.camera: {"iou": round(v.iou, 4), "unexplained": round(v.unexplained, 4),
-                                     "excess": round(v.excess, 4)} for v in self.views}}
+                                     "excess": round(v.excess, 4), "unexplained_mm": round(v.unexplained_mm, 1)}
+                          for v in self.views}}
 
 
 def _silhouettes(verts, faces, cameras, step: int) -> np.ndarray:
@@ -94,29 +101,58 @@ def _silhouettes(verts, faces, cameras, step: int) -> np.ndarray:
     return np.stack(out)
 
 
+#: The depth of a view's unexplained part is the ``UNEXPLAINED_RANK``-th largest distance
+#: of an uncovered mask pixel (at the sampled centres) from the model's silhouette, so that
+#: a few stray pixels of a mask do not count.
+UNEXPLAINED_RANK = 8
+
+
+def _unexplained_mm(mask, hand, stub, mm_per_px: float) -> float:
+    """How deep the mask's largest part that the model leaves uncovered is (mm): the
+    ``UNEXPLAINED_RANK``-th largest distance of an uncovered mask pixel to the hand's
+    silhouette. A pixel nearer the forearm stub than the hand (the forearm beyond the
+    stub's end, where a capture's arm runs on) is left out."""
+    free = mask & ~hand & ~stub
+    if np.count_nonzero(free) < UNEXPLAINED_RANK or not hand.any():
+        return 0.0
+    d_hand = cv2.distanceTransform((~hand).astype(np.uint8), cv2.DIST_L2, 5)
+    keep = free
+    if stub.any():
+        keep = free & (d_hand <= cv2.distanceTransform((~stub).astype(np.uint8), cv2.DIST_L2, 5))
+    d = d_hand[keep]
+    if d.size < UNEXPLAINED_RANK:
+        return 0.0
+    return float(np.partition(d, d.size - UNEXPLAINED_RANK)[d.size - UNEXPLAINED_RANK]) * mm_per_px
+
+
 def view_agreement(model: HandModel, pose, masks, cameras: Sequence[Camera], *, step: int = 2,
                    forearm: bool = True) -> tuple:
     """Per view the :class:`ViewAgreement` of the model at ``pose`` (31,) with ``masks``
-    (N, H, W); ``forearm``: leave out the pixels of the model's forearm stub."""
+    (N, H, W); ``forearm``: leave out the pixels of the model's forearm stub (and, for
+    ``unexplained_mm``, those nearer the stub than the hand)."""
     masks = np.asarray(masks)
     if masks.ndim != 3 or len(masks) != len(cameras):
         raise FitError(f"view_agreement: masks must be (N, H, W) for the {len(cameras)} cameras, got {masks.shape}")
     pose = np.asarray(pose, np.float64)
-    hand = _silhouettes(posed_vertices(model, pose), model.faces, cameras, step)
+    verts = posed_vertices(model, pose)
+    hand = _silhouettes(verts, model.faces, cameras, step)
     if forearm:
         stub = _silhouettes(*forearm_stub(model, pose), cameras, step) & ~hand
         kernel = np.ones((3, 3), np.uint8)
         stub = np.stack([cv2.dilate(s.astype(np.uint8), kernel) > 0 for s in stub]) & ~hand
     else:
         stub = np.zeros_like(hand)
+    centre = np.asarray(verts, np.float64).mean(axis=0)
     out = []
     for c, h, a, m in zip(cameras, hand, stub, masks):
         m = (m[::step, ::step] > 0) & ~a
         inter = float(np.count_nonzero(h & m))
         union = float(np.count_nonzero(h | m))
         nm, nh = float(np.count_nonzero(m)), float(np.count_nonzero(h))
+        z = float(np.asarray(c.R, np.float64)[2] @ centre + float(np.asarray(c.t, np.float64)[2]))
+        mm_px = step * max(z, 1.0) / float(np.asarray(c.K)[0, 0])
         out.append(ViewAgreement(c.name, inter / union if union else 0.0, 1.0 - inter / nm if nm else 1.0,
-                                 1.0 - inter / nh if nh else 1.0))
+                                 1.0 - inter / nh if nh else 1.0, _unexplained_mm(m, h, a, mm_px)))
     return tuple(out)
 
 
@@ -153,5 +189,10 @@ def assess(model: HandModel, pose, masks, cameras: Sequence[Camera], *, ok: bool
     reasons += [f"view {v.camera!r}: IoU {v.iou:.2f} < {th.doubtful_iou:g}" for v in views if v.iou < th.doubtful_iou]
     reasons += [f"view {v.camera!r}: {v.unexplained:.0%} of the mask unexplained" for v in views
                 if v.unexplained > th.doubtful_unexplained]
+    deep = [v for v in views if v.unexplained_mm > th.doubtful_unexplained_mm]
+    if deep and len(deep) >= min(2, len(views)):
+        reasons.append("views " + ", ".join(repr(v.camera) for v in deep) + ": a part of the mask "
+                       f"{max(v.unexplained_mm for v in deep):.0f} mm deep unexplained (a finger left out or "
+                       "bent away?)")
     reasons += notes
     return Quality("doubtful" if reasons else "good", views, mean, tuple(reasons), dis)

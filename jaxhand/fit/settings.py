@@ -182,20 +182,24 @@ class QualityThresholds:
     ``failed`` when the fit ended in NaN, some view's silhouette IoU is below ``failed_iou``
     or some view leaves more than ``failed_unexplained`` of its mask unexplained; ``doubtful`` when the mean IoU is below ``good_iou``, some view's is
     below ``doubtful_iou`` or some view leaves more than ``doubtful_unexplained`` of its
-    mask unexplained; ``good`` otherwise. Measured on the foreign-hand benchmark
-    (docs/foreign_hands.md)."""
+    mask unexplained, or two views (every view, with fewer) leave a part of their masks
+    deeper than ``doubtful_unexplained_mm`` (mm at the hand) unexplained; ``good``
+    otherwise. Measured on the foreign-hand benchmark (docs/foreign_hands.md)."""
 
     good_iou: float = 0.88
     doubtful_iou: float = 0.75
     failed_iou: float = 0.60
     doubtful_unexplained: float = 0.20
     failed_unexplained: float = 0.30
+    doubtful_unexplained_mm: float = 22.0
 
     def __post_init__(self):
         if not (0 <= self.failed_iou <= self.doubtful_iou <= self.good_iou <= 1) or not (
                 0 <= self.doubtful_unexplained <= self.failed_unexplained <= 1):
             raise FitError(f"QualityThresholds: need 0 <= failed_iou <= doubtful_iou <= good_iou <= 1 and "
                            f"0 <= doubtful_unexplained <= failed_unexplained <= 1, got {self}")
+        if not self.doubtful_unexplained_mm > 0:
+            raise FitError(f"QualityThresholds: doubtful_unexplained_mm must be > 0 mm, got {self.doubtful_unexplained_mm}")
 
 
 @dataclasses.dataclass(frozen=True)
