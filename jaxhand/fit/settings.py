@@ -178,11 +178,12 @@ class InitSettings:
 
 @dataclasses.dataclass(frozen=True)
 class QualityThresholds:
-    """The thresholds of a fit's quality flag (fractions; :mod:`jaxhand.fit.quality`):
-    ``failed`` when the fit ended in NaN, some view's silhouette IoU is below ``failed_iou``
-    or some view leaves more than ``failed_unexplained`` of its mask unexplained; ``doubtful`` when the mean IoU is below ``good_iou``, some view's is
-    below ``doubtful_iou`` or some view leaves more than ``doubtful_unexplained`` of its
-    mask unexplained, or two views (every view, with fewer) leave a part of their masks
+    """The thresholds of a fit's quality flag (fractions, and one depth in mm;
+    :mod:`jaxhand.fit.quality`): ``failed`` when the fit ended in NaN, some view's
+    silhouette IoU is below ``failed_iou`` or some view leaves more than
+    ``failed_unexplained`` of its mask unexplained; ``doubtful`` when the mean IoU is below
+    ``good_iou``, some view's is below ``doubtful_iou`` or some view leaves more than
+    ``doubtful_unexplained`` of its mask unexplained, or two views (every view, with fewer) leave a part of their masks
     deeper than ``doubtful_unexplained_mm`` (mm at the hand) unexplained; ``good``
     otherwise. Measured on the foreign-hand benchmark (docs/foreign_hands.md)."""
 
@@ -199,7 +200,8 @@ class QualityThresholds:
             raise FitError(f"QualityThresholds: need 0 <= failed_iou <= doubtful_iou <= good_iou <= 1 and "
                            f"0 <= doubtful_unexplained <= failed_unexplained <= 1, got {self}")
         if not self.doubtful_unexplained_mm > 0:
-            raise FitError(f"QualityThresholds: doubtful_unexplained_mm must be > 0 mm, got {self.doubtful_unexplained_mm}")
+            raise FitError("QualityThresholds: doubtful_unexplained_mm must be > 0 mm, "
+                           f"got {self.doubtful_unexplained_mm}")
 
 
 @dataclasses.dataclass(frozen=True)
