@@ -66,15 +66,18 @@ def test_quality_flags_the_truth_good_and_a_flip_or_mirror_failed(cams):
     assert d["flag"] in QUALITY_FLAGS and set(d["views"]) == {c.name for c in cams}
 
 
-def test_quality_flags_a_finger_left_out_that_the_fractions_pass(cams):
-    """A fit with the little finger curled into the palm where the masks show it spread
+@pytest.mark.parametrize("pose", ["flat", "spread"])
+def test_quality_flags_a_finger_left_out_that_the_fractions_pass(cams, pose):
+    """A fit with the little finger curled into the palm where the masks show it straight
     covers nearly all of every mask (the fractions and the IoU pass it as good), but the
-    finger's outline is left unexplained over more than 22 mm in two views: doubtful, with
-    the depth in the reason. The truth stays good, and so does a forearm in the masks that
+    finger's silhouette is left unexplained over more than 22 mm in two views: doubtful,
+    with the depth in the reason. Beside its neighbour (``flat``) too: the depth is
+    followed inside the mask, so it is the finger's length, not the ~15 mm to the ring
+    finger across the gap. The truth stays good, and so does a forearm in the masks that
     runs on beyond the model's stub (nearer the stub than the hand: not the hand's
     business)."""
     hand = default_hand()
-    p = named_pose("spread")
+    p = named_pose(pose)
     masks = render_silhouettes(hand, p, cams, forearm=420.0)
     truth = assess(hand, p, masks, cams)
     assert truth.flag == "good" and max(v.unexplained_mm for v in truth.views) < 5.0
@@ -89,6 +92,38 @@ def test_quality_flags_a_finger_left_out_that_the_fractions_pass(cams):
     assert q.to_dict()["unexplained_mm_max"] == round(deep[-1], 1)
     with pytest.raises(FitError):
         QualityThresholds(doubtful_unexplained_mm=0.0)
+
+
+def test_unexplained_depth_is_followed_inside_the_mask():
+    """``_unexplained_mm`` on drawn shapes, against their lengths: two fingers 2 px apart
+    joined at a base, the model covering the base and one finger. The other finger is
+    unexplained as deep as it is long (within the octagonal distance's 8 % and a pixel;
+    capped at ``UNEXPLAINED_CAP_MM``), though its straight distance to the covered one is
+    3 px; a forearm strip beyond the stub does not count; a rim one pixel wide is
+    shallow."""
+    from jaxhand.fit.quality import UNEXPLAINED_CAP_MM, UNEXPLAINED_RANK, _unexplained_mm
+
+    mask = np.zeros((120, 80), bool)
+    mask[90:110, 10:60] = True  # the base
+    mask[20:90, 10:20] = True  # finger A
+    mask[30:90, 22:32] = True  # finger B: 60 px long, 2 px beside A
+    hand = np.zeros_like(mask)
+    hand[90:110, 10:60] = True
+    hand[20:90, 10:20] = True
+    none = np.zeros_like(mask)
+    depth = _unexplained_mm(mask, hand, none, 0.5)  # 60 px of 0.5 mm
+    assert 30 / 1.08 - 0.5 <= depth <= 30 + 0.5
+    assert _unexplained_mm(mask, hand, none, 1.0) == UNEXPLAINED_CAP_MM  # 60 mm: capped
+    assert _unexplained_mm(mask, hand | mask, none, 1.0) == 0.0
+    rim = mask.copy()
+    rim[110, 10:60] = True  # one pixel row below the base
+    assert _unexplained_mm(rim, hand | mask, none, 1.0) <= 1.0 + 1e-6
+    arm = (hand | mask).copy()
+    arm[110:120, 25:45] = True  # the forearm's mask beyond the end of the stub
+    stub = np.zeros_like(mask)
+    stub[110:113, 25:45] = True
+    assert _unexplained_mm(arm, hand | mask, stub, 1.0) == 0.0
+    assert UNEXPLAINED_RANK >= 2
 
 
 def test_side_left_fits_a_left_hand(cams, tmp_path):

@@ -103,26 +103,54 @@ def _silhouettes(verts, faces, cameras, step: int) -> np.ndarray:
 
 #: The depth of a view's unexplained part is the ``UNEXPLAINED_RANK``-th largest distance
 #: of an uncovered mask pixel (at the sampled centres) from the model's silhouette, so that
-#: a few stray pixels of a mask do not count.
+#: a few stray pixels of a mask do not count; distances are followed inside the mask
+#: (geodesic) and capped at ``UNEXPLAINED_CAP_MM``.
 UNEXPLAINED_RANK = 8
+UNEXPLAINED_CAP_MM = 40.0
+_SQUARE = np.ones((3, 3), np.uint8)
+_CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
 
 
 def _unexplained_mm(mask, hand, stub, mm_per_px: float) -> float:
     """How deep the mask's largest part that the model leaves uncovered is (mm): the
-    ``UNEXPLAINED_RANK``-th largest distance of an uncovered mask pixel to the hand's
-    silhouette. A pixel nearer the forearm stub than the hand (the forearm beyond the
-    stub's end, where a capture's arm runs on) is left out."""
+    ``UNEXPLAINED_RANK``-th largest distance of an uncovered mask pixel from the hand's
+    silhouette, along paths inside the mask (the hand grown one sampled pixel at a time
+    within ``mask | hand``, cross and square steps in turn: an octagonal distance within
+    8 % of the straight one; a larger step would jump the gap between two fingers),
+    capped at ``UNEXPLAINED_CAP_MM``. Inside the mask, a finger left
+    out beside its neighbour is as deep as it is long, not as far as the neighbour is
+    wide. A pixel nearer the forearm stub than the hand (straight distance: the forearm
+    beyond the stub's end, where a capture's arm runs on) is left out."""
     free = mask & ~hand & ~stub
     if np.count_nonzero(free) < UNEXPLAINED_RANK or not hand.any():
         return 0.0
+    # Everything within the box of mask and hand (and a margin for the stub's distance).
+    x, y, w, h = cv2.boundingRect((mask | hand).astype(np.uint8))
+    m = 8
+    box = np.s_[max(y - m, 0):y + h + m, max(x - m, 0):x + w + m]
+    hand, stub, free, allowed = hand[box], stub[box], free[box], (mask | hand)[box].astype(np.uint8)
     d_hand = cv2.distanceTransform((~hand).astype(np.uint8), cv2.DIST_L2, 5)
-    keep = free
+    left = free  # the pixels that count, not yet reached by the grown hand
     if stub.any():
-        keep = free & (d_hand <= cv2.distanceTransform((~stub).astype(np.uint8), cv2.DIST_L2, 5))
-    d = d_hand[keep]
-    if d.size < UNEXPLAINED_RANK:
+        left = free & (d_hand <= cv2.distanceTransform((~stub).astype(np.uint8), cv2.DIST_L2, 5))
+    if np.count_nonzero(left) < UNEXPLAINED_RANK:
         return 0.0
-    return float(np.partition(d, d.size - UNEXPLAINED_RANK)[d.size - UNEXPLAINED_RANK]) * mm_per_px
+    reach = hand.astype(np.uint8)
+    size = int(np.count_nonzero(reach))
+    n_max = int(np.ceil(UNEXPLAINED_CAP_MM / mm_per_px))
+    for n in range(1, n_max + 1):
+        reach = cv2.dilate(reach, _CROSS if n % 2 else _SQUARE) & allowed
+        grown = int(np.count_nonzero(reach))
+        if grown == size:
+            # What is left lies in a part of the mask apart from the hand: its straight distance.
+            d = d_hand[left]
+            return min(UNEXPLAINED_CAP_MM, float(np.partition(d, d.size - UNEXPLAINED_RANK)[d.size - UNEXPLAINED_RANK])
+                       * mm_per_px)
+        size = grown
+        left &= reach == 0
+        if np.count_nonzero(left) < UNEXPLAINED_RANK:
+            return min(UNEXPLAINED_CAP_MM, n * mm_per_px)
+    return UNEXPLAINED_CAP_MM
 
 
 def view_agreement(model: HandModel, pose, masks, cameras: Sequence[Camera], *, step: int = 2,
