@@ -133,8 +133,9 @@ def refine_starts(model, field, starts, cover, settings: LMSettings):
 
 class Located(NamedTuple):
     """A candidate start of :func:`locate`: the hand ``model`` (its side), the start
-    ``pose`` (31,), its :class:`jaxhand.fit.quality.Quality` after the short solve, and the
-    mean IoU of every start tried for that model (K,)."""
+    ``pose`` (31,), its :class:`jaxhand.fit.quality.Quality` after the short solve (without
+    the views' unexplained depth: the starts are ranked by the IoU), and the mean IoU of
+    every start tried for that model (K,)."""
 
     model: HandModel
     pose: np.ndarray
@@ -158,7 +159,8 @@ def locate(masks, cameras: Sequence[Camera], settings: FitSettings, models: Sequ
         starts = start_hypotheses(vm, model, turns=ini.turns, curls=ini.curls)
         poses, costs = refine_starts(model, field, jnp.asarray(starts), cover, lm)
         poses, costs = np.asarray(poses), np.asarray(costs)
-        qs = [assess(model, p, masks, cameras, ok=bool(np.isfinite(c)), thresholds=settings.quality)
+        # Ranked by the IoU only: the views' unexplained depth is left out (2-3 ms a start).
+        qs = [assess(model, p, masks, cameras, ok=bool(np.isfinite(c)), thresholds=settings.quality, depth=False)
               for p, c in zip(poses, costs)]
         scores = np.array([q.iou_mean for q in qs])
         out += [Located(model, poses[k], qs[k], scores) for k in range(len(qs))]

@@ -154,10 +154,11 @@ def _unexplained_mm(mask, hand, stub, mm_per_px: float) -> float:
 
 
 def view_agreement(model: HandModel, pose, masks, cameras: Sequence[Camera], *, step: int = 2,
-                   forearm: bool = True) -> tuple:
+                   forearm: bool = True, depth: bool = True) -> tuple:
     """Per view the :class:`ViewAgreement` of the model at ``pose`` (31,) with ``masks``
     (N, H, W); ``forearm``: leave out the pixels of the model's forearm stub (and, for
-    ``unexplained_mm``, those nearer the stub than the hand)."""
+    ``unexplained_mm``, those nearer the stub than the hand); ``depth=False``: leave
+    ``unexplained_mm`` at 0 (for a caller that reads the IoU only: 2-3 ms less)."""
     masks = np.asarray(masks)
     if masks.ndim != 3 or len(masks) != len(cameras):
         raise FitError(f"view_agreement: masks must be (N, H, W) for the {len(cameras)} cameras, got {masks.shape}")
@@ -180,7 +181,7 @@ def view_agreement(model: HandModel, pose, masks, cameras: Sequence[Camera], *, 
         z = float(np.asarray(c.R, np.float64)[2] @ centre + float(np.asarray(c.t, np.float64)[2]))
         mm_px = step * max(z, 1.0) / float(np.asarray(c.K)[0, 0])
         out.append(ViewAgreement(c.name, inter / union if union else 0.0, 1.0 - inter / nm if nm else 1.0,
-                                 1.0 - inter / nh if nh else 1.0, _unexplained_mm(m, h, a, mm_px)))
+                                 1.0 - inter / nh if nh else 1.0, _unexplained_mm(m, h, a, mm_px) if depth else 0.0))
     return tuple(out)
 
 
@@ -191,15 +192,16 @@ OUTLIER_IOU = 0.15
 
 def assess(model: HandModel, pose, masks, cameras: Sequence[Camera], *, ok: bool = True,
            thresholds: QualityThresholds = QualityThresholds(), step: int = 2, forearm: bool = True,
-           consistency=None) -> Quality:
+           consistency=None, depth: bool = True) -> Quality:
     """The :class:`Quality` of a fit at ``pose`` (31,) of ``masks`` (N, H, W); ``ok``: the
     fitter's own verdict (False: NaN, so ``failed``); ``consistency``: the views' agreement
     before the fit (:func:`jaxhand.carve.view_consistency`): a disagreeing view there makes
-    the frame doubtful at best."""
+    the frame doubtful at best. ``depth=False``: without the views' unexplained depth
+    (:func:`view_agreement`), for callers that rank by the IoU only."""
     th = thresholds
     if not ok or not np.all(np.isfinite(np.asarray(pose))):
         return Quality("failed", (), 0.0, ("the fit ended in NaN",))
-    views = view_agreement(model, pose, masks, cameras, step=step, forearm=forearm)
+    views = view_agreement(model, pose, masks, cameras, step=step, forearm=forearm, depth=depth)
     before = tuple(consistency.disagreeing) if consistency is not None else ()
     after = tuple(v.camera for v in views if len(views) > 2 and v.iou < np.median(
         [u.iou for u in views if u is not v]) - OUTLIER_IOU)

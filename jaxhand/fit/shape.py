@@ -421,7 +421,8 @@ def calibrate_from_starts(masks_list: Sequence, cameras: Sequence[Camera], candi
         except FitError as e:
             error = e
             continue
-        score = float(np.mean([assess(res.model, p, m, cameras).iou_mean for p, m in zip(res.poses, masks_list)]))
+        score = float(np.mean([assess(res.model, p, m, cameras, depth=False).iou_mean
+                               for p, m in zip(res.poses, masks_list)]))
         if score > best_score:
             best, best_score = res, score
     if best is None:
