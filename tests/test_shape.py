@@ -413,3 +413,27 @@ def test_calibrate_from_starts_keeps_the_better_explaining_start(cams4, monkeypa
     monkeypatch.setattr(S, "calibrate_shape", fails)
     with pytest.raises(FitError, match="not plausible"):
         S.calibrate_from_starts(masks, cams4, [("right", np.array(p)[None])])
+
+
+def test_unknown_base_starts_locate_each_frame_once(cams4, monkeypatch):
+    """The calibration's start sets (a frame's fit and its located start) come from one
+    ``locate`` a frame: the fit starts from the same candidates, and its pose equals that
+    of a plain ``fit_frame``, which locates by itself."""
+    import jaxhand.fit.api as A
+    import jaxhand.fit.shape as S
+    p = named_pose("paper-mp10")
+    masks = np.asarray(render_silhouettes(default_hand(), p, cams4))
+    fs = FitSettings(level=6)
+    plain, _ = fit_frame(masks, cams4, None, fs)
+    calls = []
+    real = S.locate
+
+    def counted(*a, **k):
+        calls.append(1)
+        return real(*a, **k)
+
+    monkeypatch.setattr(S, "locate", counted)
+    monkeypatch.setattr(A, "locate", counted)
+    (side, fits), (side2, found) = S.unknown_base_starts([masks], cams4, fs)
+    assert len(calls) == 1 and side == side2 == "right" and fits.shape == found.shape == (1, 31)
+    assert np.allclose(fits[0], np.asarray(plain.pose), atol=1e-5)

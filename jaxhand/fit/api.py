@@ -98,7 +98,8 @@ def _better(a: FitResult, b: FitResult | None) -> bool:
 
 
 def fit_frame(masks, cameras: Sequence[Camera], init_pose=None, settings: FitSettings = FitSettings(), *,
-              model: HandModel | None = None, time_silhouettes_ms: float = 0.0) -> tuple[FitResult, object]:
+              model: HandModel | None = None, time_silhouettes_ms: float = 0.0,
+              located: Sequence | None = None) -> tuple[FitResult, object]:
     """Fit one frame: carve ``masks`` (N, H, W), build the field, run the method, and say how
     far the result can be trusted. Returns ``(result, voxel_model)``; ``result.time_ms``
     holds ``silhouettes``, ``views`` (the view check), ``init``, ``carve``, ``field``,
@@ -111,7 +112,10 @@ def fit_frame(masks, cameras: Sequence[Camera], init_pose=None, settings: FitSet
     initialisation is tried too); ``None``: the hand base is unknown,
     :func:`jaxhand.fit.init.locate` finds it (and the wrist is fitted). ``settings.side``: the model's side, or ``"auto"``: both sides are fitted and
     the one whose silhouettes agree better with the masks is kept. ``model``: the hand (e.g.
-    a profile's; mirrored for the other side), default the default hand.
+    a profile's; mirrored for the other side), default the default hand. ``located``: what
+    :func:`jaxhand.fit.init.locate` gave for these masks, cameras, settings and hands
+    already (a caller that needs the located starts too), used instead of locating
+    again while every view is kept.
 
     A fit that ends with NaN is returned flagged (``ok`` false, status ``nan``, quality
     ``failed``), never silently; an unusable frame (empty masks, hand outside the
@@ -123,8 +127,9 @@ def fit_frame(masks, cameras: Sequence[Camera], init_pose=None, settings: FitSet
     times = {"silhouettes": float(time_silhouettes_ms), "views": 0.0, "init": 0.0, "fit": 0.0, "quality": 0.0}
     masks, cameras, cons, dropped, carved = _checked_views(masks_all, cameras_all, settings, times)
     wrist_free = settings.lm.freeze_wrist is False if settings.method == "lm" else not settings.paper.freeze_wrist
+    known = located if located is not None and len(cameras) == len(cameras_all) else None
     if init_pose is None:
-        starts = _located(masks, cameras, settings, hands, times)
+        starts = _located(masks, cameras, settings, hands, times, known)
         settings = _free_wrist(settings)
     else:
         p0 = check_pose(init_pose, "init_pose")
@@ -141,8 +146,8 @@ def fit_frame(masks, cameras: Sequence[Camera], init_pose=None, settings: FitSet
     if init_pose is not None and wrist_free and best.quality.flag != "good":
         # A start that does not explain the silhouettes (turned end for end, mirrored, far
         # off): where the wrist may move, the global initialisation gets its chance too.
-        alt = _fit_starts(_located(masks, cameras, settings, hands, times), field, cov, masks, cameras, settings,
-                          times, cons)
+        alt = _fit_starts(_located(masks, cameras, settings, hands, times, known), field, cov, masks, cameras,
+                          settings, times, cons)
         located = _better(alt, best)
         best = alt if located else best
     if located and settings.init.restart and best.quality.flag != "good":
@@ -214,10 +219,11 @@ def _free_wrist(settings: FitSettings) -> FitSettings:
                                paper=dataclasses.replace(settings.paper, freeze_wrist=False))
 
 
-def _located(masks, cameras, settings, hands, times) -> list:
-    """The global initialisation's starts ``[(hand, pose), ...]``, timed into ``times``."""
+def _located(masks, cameras, settings, hands, times, known=None) -> list:
+    """The global initialisation's starts ``[(hand, pose), ...]``, timed into ``times``;
+    ``known``: :func:`jaxhand.fit.init.locate`'s output for these already."""
     t0 = time.perf_counter()
-    out = [(c.model, c.pose) for c in locate(masks, cameras, settings, hands)]
+    out = [(c.model, c.pose) for c in (known if known is not None else locate(masks, cameras, settings, hands))]
     times["init"] += elapsed_ms(t0)
     return out
 

@@ -392,11 +392,12 @@ def unknown_base_starts(masks_list: Sequence, cameras: Sequence[Camera], fit_set
     """The start sets of :func:`calibrate_from_starts` for frames whose hand base is
     unknown, each ``(side, poses (F, 31))``: the frames' fits with ``model`` (default: the
     default hand; :func:`jaxhand.fit.fit_frame`: located, restarted where not good) and
-    their located starts (:func:`jaxhand.fit.init.locate`). The side of a set is its last
-    frame's."""
+    their located starts (:func:`jaxhand.fit.init.locate`, once a frame: the fit starts
+    from the same candidates). The side of a set is its last frame's."""
     hands = hands_for(fit_settings, model)
-    fits = [fit_frame(m, cameras, None, fit_settings, model=model)[0] for m in masks_list]
-    found = [locate(m, cameras, fit_settings, hands)[0] for m in masks_list]
+    located = [locate(m, cameras, fit_settings, hands) for m in masks_list]
+    fits = [fit_frame(m, cameras, None, fit_settings, model=model, located=c)[0] for m, c in zip(masks_list, located)]
+    found = [c[0] for c in located]
     return [(fits[-1].side, np.stack([np.asarray(r.pose) for r in fits])),
             (found[-1].model.side, np.stack([np.asarray(c.pose) for c in found]))]
 
