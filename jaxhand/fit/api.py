@@ -129,7 +129,7 @@ def fit_frame(masks, cameras: Sequence[Camera], init_pose=None, settings: FitSet
     wrist_free = settings.lm.freeze_wrist is False if settings.method == "lm" else not settings.paper.freeze_wrist
     known = located if located is not None and len(cameras) == len(cameras_all) else None
     if init_pose is None:
-        starts = _located(masks, cameras, settings, hands, times, known)
+        starts = _starts_of(known) if known is not None else _located(masks, cameras, settings, hands, times)
         settings = _free_wrist(settings)
     else:
         p0 = check_pose(init_pose, "init_pose")
@@ -146,8 +146,8 @@ def fit_frame(masks, cameras: Sequence[Camera], init_pose=None, settings: FitSet
     if init_pose is not None and wrist_free and best.quality.flag != "good":
         # A start that does not explain the silhouettes (turned end for end, mirrored, far
         # off): where the wrist may move, the global initialisation gets its chance too.
-        alt = _fit_starts(_located(masks, cameras, settings, hands, times, known), field, cov, masks, cameras,
-                          settings, times, cons)
+        alt_starts = _starts_of(known) if known is not None else _located(masks, cameras, settings, hands, times)
+        alt = _fit_starts(alt_starts, field, cov, masks, cameras, settings, times, cons)
         located = _better(alt, best)
         best = alt if located else best
     if located and settings.init.restart and best.quality.flag != "good":
@@ -219,11 +219,15 @@ def _free_wrist(settings: FitSettings) -> FitSettings:
                                paper=dataclasses.replace(settings.paper, freeze_wrist=False))
 
 
-def _located(masks, cameras, settings, hands, times, known=None) -> list:
-    """The global initialisation's starts ``[(hand, pose), ...]``, timed into ``times``;
-    ``known``: :func:`jaxhand.fit.init.locate`'s output for these already."""
+def _starts_of(located) -> list:
+    """``[(hand, pose), ...]`` of :func:`jaxhand.fit.init.locate`'s candidates."""
+    return [(c.model, c.pose) for c in located]
+
+
+def _located(masks, cameras, settings, hands, times) -> list:
+    """The global initialisation's starts ``[(hand, pose), ...]``, timed into ``times``."""
     t0 = time.perf_counter()
-    out = [(c.model, c.pose) for c in (known if known is not None else locate(masks, cameras, settings, hands))]
+    out = _starts_of(locate(masks, cameras, settings, hands))
     times["init"] += elapsed_ms(t0)
     return out
 
