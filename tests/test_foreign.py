@@ -235,6 +235,39 @@ def test_a_located_fit_that_is_not_good_is_fitted_again_from_its_own_wrist(cams,
     assert res2.quality.flag == "good" and len(calls) == 1  # good from the start: no second fit
 
 
+def test_a_finger_left_out_is_fitted_again_straightened(cams, monkeypatch):
+    """A straight index among curled fingers (``point``) fitted with the index curled into
+    the palm, as the located start and the flat restart both end on procedural5's
+    ``random1`` (stood in for here: both return that start): the index's silhouette is
+    left out in several views, so the fit is also started with each curled finger
+    straightened (``straightened_starts``), which recovers the hand. Without those starts
+    the fit stays wrong and is flagged."""
+    import jaxhand.fit.api as api
+    from jaxhand.fit.init import straightened_starts
+    from jaxhand.fit.quality import deep_views
+    hand = default_hand()
+    p = named_pose("point")
+    masks = render_silhouettes(hand, p, cams)
+    true_tips = np.asarray(fingertips(hand, jnp.asarray(p)))
+    bad = np.array(p, np.float32)
+    for j in ("mp_flex", "pip_flex", "dip_flex"):
+        bad[DOF_INDEX[f"index_{j}"]] = bad[DOF_INDEX[f"middle_{j}"]]
+    assert len(straightened_starts(bad)) == 4 and len(straightened_starts(p)) == 3
+    monkeypatch.setattr(api, "_located", lambda masks, cameras, settings, hands, times: [(hands[0], bad)])
+    monkeypatch.setattr(api, "restart_starts", lambda pose, shift: bad[None])
+    fs = FitSettings(side="right")
+    monkeypatch.setattr(api, "straightened_starts", lambda pose: np.zeros((0, 31), np.float32))
+    res0, _ = fit_frame(masks, cams, None, fs, model=hand)
+    assert _tip_error(res0, true_tips)[1] > 30.0 and res0.quality.flag != "good"
+    assert deep_views(res0.quality.views, fs.quality)
+    monkeypatch.setattr(api, "straightened_starts", straightened_starts)
+    res, _ = fit_frame(masks, cams, None, fs, model=hand)
+    e = _tip_error(res, true_tips)
+    # The index recovered; the curled fingers' tips, hidden in the fist, are as before.
+    assert res.quality.flag == "good" and e[1] < 3.0 and e.mean() < 4.0
+    assert e.max() <= _tip_error(res0, true_tips)[[0, 2, 3, 4]].max() + 1.0
+
+
 def test_benchmark_case_goes_on_when_the_calibration_is_refused(tmp_path, monkeypatch):
     """A case whose calibration refuses every start (jaxhand's FitError, as the CLI's
     --calibrate-shape gives it) is recorded, not a crash of the whole benchmark: the

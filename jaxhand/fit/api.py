@@ -30,11 +30,11 @@ from ..hand import HandModel, default_hand, mirror_hand, skin
 from ..cpu_options import FITTER_OPTIONS
 from ..program_cache import cached_jit
 from .coverage import make_coverage
-from .init import locate, restart_starts
+from .init import locate, restart_starts, straightened_starts
 from .lm import fit_lm
 from .paper import fit_paper
 from .pose import check_pose
-from .quality import assess
+from .quality import assess, deep_views
 from .result import FitResult
 from .settings import METHODS, FitSettings, needs_coverage
 
@@ -236,11 +236,22 @@ def _restarted(best: FitResult, hands, field, cov, masks, cameras, settings: Fit
     """``best`` fitted again from :func:`jaxhand.fit.init.restart_starts` (a flat hand at
     its own fitted wrist, and moved a finger's width each way): the located starts' palm
     can be a few mm off, and the fingers' search from it then settles a digit in its
-    neighbour's place. The fit that explains the silhouettes best (:func:`_better`)."""
+    neighbour's place. Where the best of those still leaves a finger's silhouette out
+    (:func:`jaxhand.fit.quality.deep_views`), also from
+    :func:`jaxhand.fit.init.straightened_starts`. The fit that explains the silhouettes
+    best (:func:`_better`)."""
     hand = next((h for h in hands if h.side == best.side), hands[0])
     starts = [(hand, p) for p in restart_starts(best.pose, settings.init.restart_shift_mm)]
     again = _fit_starts(starts, field, cov, masks, cameras, settings, times, cons)
-    return again if _better(again, best) else best
+    best = again if _better(again, best) else best
+    if deep_views(best.quality.views, settings.quality):
+        # Part of a finger's silhouette is left out in several views: the fit with each
+        # curled finger straightened in turn (a straight finger among curled ones).
+        starts = [(hand, p) for p in straightened_starts(best.pose)]
+        if starts:
+            again = _fit_starts(starts, field, cov, masks, cameras, settings, times, cons)
+            best = again if _better(again, best) else best
+    return best
 
 
 def _fit_starts(starts, field, cov, masks, cameras, settings: FitSettings, times, cons=None) -> FitResult:

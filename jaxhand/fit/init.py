@@ -33,14 +33,15 @@ from ..cpu_options import top_level_jit
 from ..errors import FitError
 from ..field import build_field
 from ..geometry import matrix_to_rotvec, rotation_about, rotvecs_to_matrices_np
-from ..hand import N_DOF, HandModel
+from ..hand import DOF_INDEX, FINGERS, N_DOF, HandModel
 from .coverage import make_coverage
 from .lm import curl_start, fit_lm, solve
 from .pose import WRIST_R, WRIST_T
 from .quality import Quality, assess
 from .settings import FitSettings, LMSettings
 
-__all__ = ["pca_hypotheses", "start_hypotheses", "restart_starts", "refine_starts", "Located", "locate",
+__all__ = ["pca_hypotheses", "start_hypotheses", "restart_starts", "straightened_starts", "refine_starts", "Located",
+           "locate",
            "init_from_voxels"]
 
 #: Centre of the flat hand's volume in the hand frame (mm), for placing the wrist.
@@ -118,6 +119,29 @@ def restart_starts(pose, shift_mm: float) -> np.ndarray:
                 p[WRIST_T] += (sign * shift_mm * R[:, axis]).astype(np.float32)
                 out.append(p)
     return np.stack(out)
+
+
+#: A finger whose MP + PIP + DIP flexion is at least this (degrees) gets a straightened
+#: restart.
+STRAIGHTEN_MIN_DEG = 30.0
+
+
+def straightened_starts(pose, min_deg: float = STRAIGHTEN_MIN_DEG) -> np.ndarray:
+    """Restarts of a fit that leaves a finger's silhouette unexplained: ``pose`` with one
+    curled finger (MP + PIP + DIP flexion at least ``min_deg``) at a time straightened
+    (its three flexions 0, its spread kept), the rest kept (K, 31), K = 0-4. A straight
+    finger among curled ones can be fitted curled into the palm, and the search from a
+    flat hand curls it again with its neighbours; from the fit with that finger straight
+    it stays (docs/foreign_hands.md)."""
+    pose = np.asarray(pose, np.float32)
+    out = []
+    for f in FINGERS:
+        flex = [DOF_INDEX[f"{f}_{j}_flex"] for j in ("mp", "pip", "dip")]
+        if math.degrees(float(pose[flex].sum())) >= min_deg:
+            p = pose.copy()
+            p[flex] = 0.0
+            out.append(p)
+    return np.stack(out) if out else np.zeros((0, N_DOF), np.float32)
 
 
 @top_level_jit(static_argnames=("settings",))

@@ -25,10 +25,10 @@ jaxhand's mesh, and deliberately flipped or mirrored ones. Rendering runs at eve
 ``step``-th pixel centre (default 2: 320 x 240 of a 640 x 480 view; model and mask are
 sampled at the same centres).
 
-What it holds: :class:`ViewAgreement`, :class:`Quality`, :func:`view_agreement` and
-:func:`assess`. What it does not: the thresholds (:class:`QualityThresholds`, in
-:mod:`jaxhand.fit.settings`), the fitting itself, or the checks of the input masks
-(:mod:`jaxhand.silhouette`).
+What it holds: :class:`ViewAgreement`, :class:`Quality`, :func:`view_agreement`,
+:func:`deep_views` (the finger-left-out rule) and :func:`assess`. What it does not: the
+thresholds (:class:`QualityThresholds`, in :mod:`jaxhand.fit.settings`), the fitting
+itself, or the checks of the input masks (:mod:`jaxhand.silhouette`).
 """
 
 from __future__ import annotations
@@ -45,7 +45,7 @@ from ..hand import HandModel
 from ..render import forearm_stub, posed_vertices, rasterize
 from .settings import QualityThresholds
 
-__all__ = ["ViewAgreement", "Quality", "QUALITY_FLAGS", "view_agreement", "assess"]
+__all__ = ["ViewAgreement", "Quality", "QUALITY_FLAGS", "view_agreement", "deep_views", "assess"]
 
 QUALITY_FLAGS = ("good", "doubtful", "failed")
 
@@ -190,6 +190,14 @@ def view_agreement(model: HandModel, pose, masks, cameras: Sequence[Camera], *, 
 OUTLIER_IOU = 0.15
 
 
+def deep_views(views, thresholds: QualityThresholds) -> list:
+    """The views that leave a part of their masks deeper than
+    ``thresholds.doubtful_unexplained_mm`` unexplained, where there are two of them or more
+    (every view, with fewer): a finger left out or bent away; else ``[]``."""
+    deep = [v for v in views if v.unexplained_mm > thresholds.doubtful_unexplained_mm]
+    return deep if deep and len(deep) >= min(2, len(views)) else []
+
+
 def assess(model: HandModel, pose, masks, cameras: Sequence[Camera], *, ok: bool = True,
            thresholds: QualityThresholds = QualityThresholds(), step: int = 2, forearm: bool = True,
            consistency=None, depth: bool = True) -> Quality:
@@ -219,8 +227,8 @@ def assess(model: HandModel, pose, masks, cameras: Sequence[Camera], *, ok: bool
     reasons += [f"view {v.camera!r}: IoU {v.iou:.2f} < {th.doubtful_iou:g}" for v in views if v.iou < th.doubtful_iou]
     reasons += [f"view {v.camera!r}: {v.unexplained:.0%} of the mask unexplained" for v in views
                 if v.unexplained > th.doubtful_unexplained]
-    deep = [v for v in views if v.unexplained_mm > th.doubtful_unexplained_mm]
-    if deep and len(deep) >= min(2, len(views)):
+    deep = deep_views(views, th)
+    if deep:
         reasons.append("views " + ", ".join(repr(v.camera) for v in deep) + ": a part of the mask "
                        f"{max(v.unexplained_mm for v in deep):.0f} mm deep unexplained (a finger left out or "
                        "bent away?)")
