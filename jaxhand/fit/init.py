@@ -12,8 +12,9 @@ as the right one, but it does not draw the right silhouettes. :func:`locate` doe
 each candidate side.
 
 What it holds: :func:`pca_hypotheses` (the older four PCA starts), :func:`start_hypotheses`,
-:func:`refine_starts`, :func:`locate`, and :func:`init_from_voxels` (the best PCA start by
-voxel cost, kept for callers without masks). It does not fit the fingers (that is
+:func:`refine_starts`, :func:`locate`, the restarts of a located fit that is not good
+(:func:`restart_starts`, :func:`straightened_starts`), and :func:`init_from_voxels` (the
+best PCA start by voxel cost, kept for callers without masks). It does not fit the fingers (that is
 :func:`jaxhand.fit.api.fit_frame`'s full solve from the start it returns).
 """
 
