@@ -43,6 +43,7 @@ from ..camera import Camera, project_numpy
 from ..errors import FitError
 from ..hand import HandModel
 from ..render import forearm_stub, posed_vertices, rasterize
+from .coverage import mm_per_px
 from .settings import QualityThresholds
 
 __all__ = ["ViewAgreement", "Quality", "QUALITY_FLAGS", "view_agreement", "deep_views", "assess"]
@@ -171,17 +172,15 @@ def view_agreement(model: HandModel, pose, masks, cameras: Sequence[Camera], *, 
         stub = np.stack([cv2.dilate(s.astype(np.uint8), kernel) > 0 for s in stub]) & ~hand
     else:
         stub = np.zeros_like(hand)
-    centre = np.asarray(verts, np.float64).mean(axis=0)
+    mm_px = step * np.asarray(mm_per_px(cameras, np.asarray(verts, np.float64).mean(axis=0)), np.float64)
     out = []
-    for c, h, a, m in zip(cameras, hand, stub, masks):
+    for c, h, a, m, q in zip(cameras, hand, stub, masks, mm_px):
         m = (m[::step, ::step] > 0) & ~a
         inter = float(np.count_nonzero(h & m))
         union = float(np.count_nonzero(h | m))
         nm, nh = float(np.count_nonzero(m)), float(np.count_nonzero(h))
-        z = float(np.asarray(c.R, np.float64)[2] @ centre + float(np.asarray(c.t, np.float64)[2]))
-        mm_px = step * max(z, 1.0) / float(np.asarray(c.K)[0, 0])
         out.append(ViewAgreement(c.name, inter / union if union else 0.0, 1.0 - inter / nm if nm else 1.0,
-                                 1.0 - inter / nh if nh else 1.0, _unexplained_mm(m, h, a, mm_px) if depth else 0.0))
+                                 1.0 - inter / nh if nh else 1.0, _unexplained_mm(m, h, a, float(q)) if depth else 0.0))
     return tuple(out)
 
 

@@ -183,9 +183,9 @@ class QualityThresholds:
     silhouette IoU is below ``failed_iou`` or some view leaves more than
     ``failed_unexplained`` of its mask unexplained; ``doubtful`` when the mean IoU is below
     ``good_iou``, some view's is below ``doubtful_iou`` or some view leaves more than
-    ``doubtful_unexplained`` of its mask unexplained, or two views (every view, with fewer) leave a part of their masks
-    deeper than ``doubtful_unexplained_mm`` (mm at the hand) unexplained; ``good``
-    otherwise. Measured on the foreign-hand benchmark (docs/foreign_hands.md)."""
+    ``doubtful_unexplained`` of its mask unexplained, or two views (every view, with
+    fewer) leave a part of their masks deeper than ``doubtful_unexplained_mm`` (mm at the
+    hand) unexplained; ``good`` otherwise. Measured on the foreign-hand benchmark (docs/foreign_hands.md)."""
 
     good_iou: float = 0.88
     doubtful_iou: float = 0.75
