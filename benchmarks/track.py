@@ -5,6 +5,14 @@ tracked end to end (carve -> field -> warm-started fit) and cold-fitted frame by
     python benchmarks/track.py                      # 100 frames, level 7, 4 views
     python benchmarks/track.py --n 200 --cold-every 10
     python benchmarks/track.py --ablation           # also the single-start tracker
+    python benchmarks/track.py --hand procedural0-right --calibrate-frames 2   # a foreign hand
+
+``--hand``: whose silhouettes are tracked: ``own`` (jaxhand's own mesh, the default) or a
+procedural foreign hand ``procedural<seed>-<right|left>`` (benchmarks/procedural_hands.py:
+its own proportions and surface, rendered from its own mesh), tracked with the default model
+of its side; ``--calibrate-frames K`` calibrates the hand's shape on the first K open frames
+inside tracking (``TrackSettings.calibrate_frames``) and tracks the rest with that profile.
+On a foreign hand the fingertip errors are against that hand's own fingertips.
 
 Prints frames/s, the per-stage medians in the layout of the paper's Table 1, the
 re-initialisations, and joint / fingertip errors of tracking against cold fitting of the
@@ -17,24 +25,68 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
 from jaxhand import rig
 from jaxhand.fit import FitSettings, fit_frame, pose_errors
 from jaxhand.fit.track import TrackSettings, track
+from jaxhand.fit.api import hands_for
+from jaxhand.fit.result import batch_fingertips
 from jaxhand.hand import default_hand
 from jaxhand.sim import render_silhouettes, sequence_poses
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import procedural_hands as PH  # noqa: E402
 
 STAGES = (("silhouettes / capture", ("silhouettes",)),
           ("voxel model (carve + field + contours)", ("carve", "field", "coverage")),
           ("pose estimation (fit)", ("fit",)), ("total", ("total",)))
 
 
-def _errors(model, poses, truth):
-    e = pose_errors(np.asarray(poses), np.asarray(truth), model)
-    return np.asarray(e["mean_deg"]), np.asarray(e["tip_mm"])
+def _scene(name: str, cams, P):
+    """``(model, masks per frame, true fingertips (n, 5, 3) mm or None)``: ``own`` renders
+    jaxhand's default mesh (its tips are the model's); ``procedural<seed>-<side>`` a foreign
+    hand, tracked with the default model of its side."""
+    if name == "own":
+        model = default_hand()
+        render_silhouettes(model, P[0], cams)  # compile the renderer before the timed frames
+        return model, [render_silhouettes(model, p, cams) for p in P], None
+    try:
+        seed, side = name[len("procedural"):].split("-")
+        hand = PH.ProceduralHand(PH.sample_shape(int(seed), side))
+    except ValueError:
+        raise SystemExit(f"--hand: 'own' or 'procedural<seed>-<right|left>', got {name!r}")
+    model = hands_for(FitSettings(side=side))[0]
+    return model, [hand.masks(p, cams) for p in P], np.stack([hand.fingertips(p) for p in P])
+
+
+def _models(out, model):
+    """The model each tracked frame was fitted with (a calibration inside tracking changes
+    it after the frame it ran on)."""
+    models = []
+    for f in out:
+        models.append(model)
+        if f.shape is not None:
+            model = f.shape.model
+    return models
+
+
+def _errors(models, poses, truth, true_tips=None):
+    """Per frame the mean finger joint error (deg) and the mean fingertip error (mm): against
+    the truth's pose drawn by the same model, or against ``true_tips`` (a foreign hand's)."""
+    poses = np.asarray(poses)
+    e = pose_errors(poses, np.asarray(truth), models[0])
+    if true_tips is None and all(m is models[0] for m in models):
+        return np.asarray(e["mean_deg"]), np.asarray(e["tip_mm"])
+    tips = np.stack([np.asarray(batch_fingertips(m, poses[k:k + 1]))[0] for k, m in enumerate(models)])
+    if true_tips is None:
+        true_tips = np.stack([np.asarray(batch_fingertips(m, np.asarray(truth)[k:k + 1], ))[0]
+                              for k, m in enumerate(models)])
+    return np.asarray(e["mean_deg"]), np.linalg.norm(tips - true_tips, axis=-1).mean(-1)
 
 
 def _table(rows):
@@ -49,13 +101,14 @@ def _table(rows):
         print(f"  {label:40s}" + "".join(cells))
 
 
-def run_track(model, cams, masks, truth, fs, ts, label):
+def run_track(model, cams, masks, truth, fs, ts, label, true_tips=None):
     frames = [(f"{k:06d}", m) for k, m in enumerate(masks)]
     t0 = time.perf_counter()
     out = track(frames, cams, _start(truth), fs, ts, model=model)
     wall = time.perf_counter() - t0
     poses = np.stack([np.asarray(f.result.pose) for f in out])
-    err, tip = _errors(model, poses, truth)
+    models = _models(out, model)
+    err, tip = _errors(models, poses, truth, true_tips)
     n_re = sum(f.reinitialised for f in out)
     reasons = {}
     for f in out:
@@ -66,8 +119,16 @@ def run_track(model, cams, masks, truth, fs, ts, label):
           f"(first frame's full solve included); {n_re} (re)initialisation(s) {reasons}")
     print(f"  joint error mean {err.mean():.2f} deg, p95 {np.percentile(err, 95):.2f} deg, max {err.max():.2f} deg;"
           f" fingertips mean {tip.mean():.2f} mm, p95 {np.percentile(tip, 95):.2f} mm")
+    cal = [f for f in out if f.shape is not None]
+    if cal:
+        c = cal[0]
+        print(f"  calibrated inside tracking after frame {c.name} (on {list(c.shape.profile.calibration['frame_names'])}),"
+              f" {c.result.time_ms.get('calibrate', 0.0) / 1e3:.1f} s; frames after it: joint error mean "
+              f"{err[int(c.name) + 1:].mean():.2f} deg, fingertips mean {tip[int(c.name) + 1:].mean():.2f} mm")
+    elif ts.calibrate_frames:
+        print(f"  no calibration: fewer than {ts.calibrate_frames} tracked frames were open hands")
     return {"frames": out, "wall_s": wall, "fps": len(out) / wall, "err": err, "tip": tip, "n_reinit": n_re,
-            "warm_times": warm, "reasons": reasons}
+            "warm_times": warm, "reasons": reasons, "models": models}
 
 
 def _start(truth):
@@ -88,27 +149,25 @@ def main(argv=None):
     ap.add_argument("--no-prefetch", action="store_true", help="also time without the carving thread")
     ap.add_argument("--ablation", action="store_true", help="also run the single-start tracker (curl 0, 10 steps)")
     ap.add_argument("--json", default=None, help="write the figures to this file")
+    ap.add_argument("--hand", default="own", help="'own' (jaxhand's mesh) or procedural<seed>-<right|left>")
+    ap.add_argument("--calibrate-frames", type=int, default=0,
+                    help="calibrate the hand's shape on the first K open frames inside tracking (0: off)")
     args = ap.parse_args(argv)
 
-    model = default_hand()
     cams = rig(args.rig)
     P = sequence_poses(args.n, seed=args.seed)
-    t0 = time.perf_counter()
-    render_silhouettes(model, P[0], cams)
-    t_sil = []
-    masks = []
-    for p in P:
-        t1 = time.perf_counter()
-        masks.append(render_silhouettes(model, p, cams))
-        t_sil.append((time.perf_counter() - t1) * 1000)
+    t1 = time.perf_counter()
+    model, masks, true_tips = _scene(args.hand, cams, P)
+    t_sil = (time.perf_counter() - t1) * 1000 / args.n
     step = np.degrees(np.abs(np.diff(P[:, 6:], axis=0))).max(1)
-    print(f"sequence: {args.n} frames, {len(cams)} views, level {args.level} ({512 / 2 ** args.level:g} mm voxels); "
+    print(f"sequence: {args.n} frames of {args.hand if true_tips is not None else 'jaxhand' + chr(39) + 's own mesh'}"
+          f" ({model.side} hand model), {len(cams)} views, level {args.level} ({512 / 2 ** args.level:g} mm voxels); "
           f"largest finger joint change per frame: median {np.median(step):.1f} deg, max {step.max():.1f} deg; "
-          f"wrist drift {np.ptp(P[:, 0:3], 0).max():.0f} mm; silhouettes given (the simulator renders them in "
-          f"{np.median(t_sil):.1f} ms, not counted)")
+          f"wrist drift {np.ptp(P[:, 0:3], 0).max():.0f} mm; silhouettes given (rendered in "
+          f"{t_sil:.1f} ms a frame, not counted)")
 
     fs = FitSettings(level=args.level)
-    ts = TrackSettings()
+    ts = TrackSettings(calibrate_frames=args.calibrate_frames)
     # Warm-up: every path compiles (first-frame solve, warm solve, a re-initialisation).
     t0 = time.perf_counter()
     track([(str(k), masks[k]) for k in (0, 1, 2)], cams, _start(P), fs, ts, model=model)
@@ -116,29 +175,33 @@ def main(argv=None):
     compile_s = time.perf_counter() - t0
     print(f"compile + warm-up: {compile_s:.1f} s (not in the figures below)")
 
-    runs = {"tracking": run_track(model, cams, masks, P, fs, ts, "tracking")}
+    runs = {"tracking": run_track(model, cams, masks, P, fs, ts, "tracking", true_tips)}
     if args.no_prefetch:
         runs["no prefetch"] = run_track(model, cams, masks, P, fs, dataclasses.replace(ts, prefetch=0),
-                                        "tracking, no carving thread")
+                                        "tracking, no carving thread", true_tips)
     if args.ablation:
         single = dataclasses.replace(ts, curl=0.0, steps=10)
         run_track(model, cams, masks[:2], P[:2], fs, single, "warm-up single start")
-        runs["single start"] = run_track(model, cams, masks, P, fs, single, "single-start tracker (curl 0, 10 steps)")
+        runs["single start"] = run_track(model, cams, masks, P, fs, single, "single-start tracker (curl 0, 10 steps)",
+                                         true_tips)
 
     # Cold: the full multi-start solve of every k-th frame from flat fingers at the true
     # wrist of the first frame, wrist free (what fitting each frame alone does).
     idx = np.arange(0, args.n, args.cold_every)
+    # With a calibration inside tracking, the cold fits use the calibrated model too.
+    cold_model = runs["tracking"]["models"][-1]
     cold_fs = dataclasses.replace(fs, lm=dataclasses.replace(fs.lm, freeze_wrist=False))
-    fit_frame(masks[0], cams, _start(P), cold_fs, model=model)  # compile
+    fit_frame(masks[0], cams, _start(P), cold_fs, model=cold_model)  # compile
     cold, cold_t = [], []
     for k in idx:
-        r, _ = fit_frame(masks[k], cams, _start(P), cold_fs, model=model)
+        r, _ = fit_frame(masks[k], cams, _start(P), cold_fs, model=cold_model)
         cold.append(np.asarray(r.pose))
         cold_t.append(r.time_ms)
-    ce, ctip = _errors(model, np.stack(cold), P[idx])
+    ce, ctip = _errors([cold_model] * len(idx), np.stack(cold), P[idx], None if true_tips is None else true_tips[idx])
     tr = runs["tracking"]
     te, ttip = tr["err"][idx], tr["tip"][idx]
-    print(f"\n== tracking vs cold fitting on the same {len(idx)} frames (every {args.cold_every}th) ==")
+    print(f"\n== tracking vs cold fitting on the same {len(idx)} frames (every {args.cold_every}th)"
+          f"{', cold with the calibrated model' if cold_model is not model else ''} ==")
     print(f"  {'':10s}{'joint mean':>12s}{'joint p95':>12s}{'tip mean':>12s}{'tip p95':>12s}{'frames/s':>10s}")
     print(f"  {'tracking':10s}{te.mean():12.2f}{np.percentile(te, 95):12.2f}{ttip.mean():12.2f}"
           f"{np.percentile(ttip, 95):12.2f}{tr['fps']:10.1f}")
@@ -154,7 +217,7 @@ def main(argv=None):
     print("  (with the carving thread, carve + field of the next frame overlap this frame's fit: "
           "the frame rate is above 1000 / total)")
     if args.json:
-        doc = {"n": args.n, "level": args.level, "views": len(cams), "compile_s": compile_s,
+        doc = {"n": args.n, "hand": args.hand, "calibrate_frames": args.calibrate_frames, "level": args.level, "views": len(cams), "compile_s": compile_s,
                "tracking": {k: {"fps": r["fps"], "n_reinit": r["n_reinit"], "err_mean_deg": float(r["err"].mean()),
                                 "err_p95_deg": float(np.percentile(r["err"], 95)), "tip_mean_mm": float(r["tip"].mean()),
                                 "median_ms": {s: float(np.median([t[s] for t in r["warm_times"]]))
