@@ -7,10 +7,11 @@ tracked end to end (carve -> field -> warm-started fit) and cold-fitted frame by
     python benchmarks/track.py --ablation           # also the single-start tracker
     python benchmarks/track.py --hand procedural0-right --calibrate-frames 2   # a foreign hand
 
-``--hand``: whose silhouettes are tracked: ``own`` (jaxhand's own mesh, the default) or a
+``--hand``: whose silhouettes are tracked: ``own`` (jaxhand's own mesh, the default), a
 procedural foreign hand ``procedural<seed>-<right|left>`` (benchmarks/procedural_hands.py:
-its own proportions and surface, rendered from its own mesh), tracked with the default model
-of its side; ``--calibrate-frames K`` calibrates the hand's shape on the first K open frames
+its own proportions and surface, rendered from its own mesh) or a robot hand rendered by
+MuJoCo (``inspire_right`` ...; benchmarks/robot_hands.py, after ``bash
+benchmarks/setup_foreign.sh``), tracked with the default model of its side; ``--calibrate-frames K`` calibrates the hand's shape on the first K open frames
 inside tracking (``TrackSettings.calibrate_frames``) and tracks the rest with that profile.
 On a foreign hand the fingertip errors are against that hand's own fingertips.
 
@@ -36,11 +37,12 @@ from jaxhand.fit import FitSettings, fit_frame, pose_errors
 from jaxhand.fit.track import TrackSettings, track
 from jaxhand.fit.api import hands_for
 from jaxhand.fit.result import batch_fingertips
-from jaxhand.hand import default_hand
+from jaxhand.hand import DOF_INDEX, default_hand
 from jaxhand.sim import render_silhouettes, sequence_poses
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import procedural_hands as PH  # noqa: E402
+import robot_hands as RH  # noqa: E402  (MuJoCo is imported only for a robot hand)
 
 STAGES = (("silhouettes / capture", ("silhouettes",)),
           ("voxel model (carve + field + contours)", ("carve", "field", "coverage")),
@@ -55,11 +57,22 @@ def _scene(name: str, cams, P):
         model = default_hand()
         render_silhouettes(model, P[0], cams)  # compile the renderer before the timed frames
         return model, [render_silhouettes(model, p, cams) for p in P], None
+    if name in RH.HANDS:
+        robot = RH.RobotHand(name, cams)
+        masks, tips = [], []
+        try:
+            for p in P:
+                robot.set_pose(p, DOF_INDEX)
+                masks.append(robot.masks())
+                tips.append(robot.fingertips())
+        finally:
+            robot.close()
+        return hands_for(FitSettings(side=robot.side))[0], masks, np.stack(tips)
     try:
         seed, side = name[len("procedural"):].split("-")
         hand = PH.ProceduralHand(PH.sample_shape(int(seed), side))
     except ValueError:
-        raise SystemExit(f"--hand: 'own' or 'procedural<seed>-<right|left>', got {name!r}")
+        raise SystemExit(f"--hand: 'own', 'procedural<seed>-<right|left>' or one of {RH.HANDS}, got {name!r}")
     model = hands_for(FitSettings(side=side))[0]
     return model, [hand.masks(p, cams) for p in P], np.stack([hand.fingertips(p) for p in P])
 
@@ -149,9 +162,12 @@ def main(argv=None):
     ap.add_argument("--no-prefetch", action="store_true", help="also time without the carving thread")
     ap.add_argument("--ablation", action="store_true", help="also run the single-start tracker (curl 0, 10 steps)")
     ap.add_argument("--json", default=None, help="write the figures to this file")
-    ap.add_argument("--hand", default="own", help="'own' (jaxhand's mesh) or procedural<seed>-<right|left>")
+    ap.add_argument("--hand", default="own",
+                    help="'own' (jaxhand's mesh), procedural<seed>-<right|left>, or a robot hand (inspire_right ...)")
     ap.add_argument("--calibrate-frames", type=int, default=0,
                     help="calibrate the hand's shape on the first K open frames inside tracking (0: off)")
+    ap.add_argument("--contour-stride", type=int, default=TrackSettings().contour_stride,
+                    help="a tracked frame's coverage term uses every k-th contour sample (TrackSettings.contour_stride)")
     args = ap.parse_args(argv)
 
     cams = rig(args.rig)
@@ -167,7 +183,7 @@ def main(argv=None):
           f"{t_sil:.1f} ms a frame, not counted)")
 
     fs = FitSettings(level=args.level)
-    ts = TrackSettings(calibrate_frames=args.calibrate_frames)
+    ts = TrackSettings(calibrate_frames=args.calibrate_frames, contour_stride=args.contour_stride)
     # Warm-up: every path compiles (first-frame solve, warm solve, a re-initialisation).
     t0 = time.perf_counter()
     track([(str(k), masks[k]) for k in (0, 1, 2)], cams, _start(P), fs, ts, model=model)
@@ -217,7 +233,8 @@ def main(argv=None):
     print("  (with the carving thread, carve + field of the next frame overlap this frame's fit: "
           "the frame rate is above 1000 / total)")
     if args.json:
-        doc = {"n": args.n, "hand": args.hand, "calibrate_frames": args.calibrate_frames, "level": args.level, "views": len(cams), "compile_s": compile_s,
+        doc = {"n": args.n, "hand": args.hand, "calibrate_frames": args.calibrate_frames,
+               "contour_stride": args.contour_stride, "level": args.level, "views": len(cams), "compile_s": compile_s,
                "tracking": {k: {"fps": r["fps"], "n_reinit": r["n_reinit"], "err_mean_deg": float(r["err"].mean()),
                                 "err_p95_deg": float(np.percentile(r["err"], 95)), "tip_mean_mm": float(r["tip"].mean()),
                                 "median_ms": {s: float(np.median([t[s] for t in r["warm_times"]]))

@@ -75,6 +75,7 @@ def test_init_frames_and_numeric_flags(tmp_path, capture, capsys, no_work):
     for flag in ("--level", "--iterations", "--field-level"):
         _refused(["--capture", str(capture), flag, "0"], capsys, f"{flag} 0: must be")
     _refused(["--capture", str(capture), "--level", "6", "--field-level", "7"], capsys, "finer than --level")
+    _refused(["--capture", str(capture), "--track", "--contour-stride", "0"], capsys, "--contour-stride 0: must be")
     _refused(["--capture", str(capture), "--drop-view", "nope"], capsys, "--drop-view nope", "front")
 
 

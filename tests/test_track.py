@@ -154,3 +154,23 @@ def test_cli_track_calibrate_shape_writes_the_profile(big_seq, cams4, tmp_path, 
     for k, n in enumerate(names):
         doc = json.loads((tmp_path / "out" / f"{n}.json").read_text())
         assert doc["calibrated_on"] == ([] if k == 0 else ["000000"])
+
+
+def test_contour_stride_thins_the_warm_fits_samples_evenly(seq, cams4):
+    """``contour_stride`` k: a warm-started frame's coverage holds every k-th contour sample,
+    which is the even sampling at ``N_CONTOUR / k`` of each view (no sample doubled or
+    skipped); 1 keeps the coverage as it is; out-of-range strides are refused."""
+    from jaxhand.fit.coverage import N_CONTOUR, contour_samples, make_coverage
+    from jaxhand.fit.track import _thinned
+
+    masks = seq[1][3]
+    cov = make_coverage(masks, cams4)
+    assert _thinned(cov, 1) is cov and _thinned(None, 2) is None
+    for k in (2, 4):
+        thin = _thinned(cov, k)
+        want = np.stack([contour_samples(m, N_CONTOUR // k) for m in masks])
+        np.testing.assert_array_equal(np.asarray(thin.points), want)
+        np.testing.assert_array_equal(np.asarray(thin.outside), np.asarray(cov.outside))
+    for bad in (0, 9, 1.5):
+        with pytest.raises(FitError, match="contour_stride"):
+            TrackSettings(contour_stride=bad)

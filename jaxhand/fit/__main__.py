@@ -82,6 +82,9 @@ def _parse(argv):
     ap.add_argument("--track", action="store_true", help="fit the frames in order, each warm-started "
                     "from the previous one (see jaxhand.fit.track)")
     ap.add_argument("--smooth", type=float, default=0.1, help="--track: temporal smoothness weight (per deg)")
+    ap.add_argument("--contour-stride", type=int, default=TrackSettings().contour_stride,
+                    help="--track: a tracked frame's coverage term uses every k-th contour sample (1-8; 2: "
+                         "faster tracked frames, slightly less accurate on foreign hands; docs/tracking.md)")
     ap.add_argument("--hand", default=None, metavar="PROFILE",
                     help="fit with the hand of a profile JSON (written by --calibrate-shape; docs/hand_shape.md)")
     ap.add_argument("--calibrate-shape", action="store_true",
@@ -139,6 +142,8 @@ def _check_flags(args):
                            "is built from the octree, so its level can be at most the octree's")
     if args.smooth < 0:
         raise JaxhandError(f"--smooth {args.smooth}: must be >= 0")
+    if not 1 <= args.contour_stride <= 8:
+        raise JaxhandError(f"--contour-stride {args.contour_stride}: must be in 1..8")
     writable_folder(args.out, "--out")
 
 
@@ -335,7 +340,7 @@ def _run_track(args, job: _Job) -> int:
 
     # As for single frames: the wrist is fitted unless --init gives a known base (and no
     # --free-wrist); a hand that moves needs --free-wrist.
-    ts = TrackSettings(smooth=args.smooth, free_wrist=not job.known_base,
+    ts = TrackSettings(smooth=args.smooth, free_wrist=not job.known_base, contour_stride=args.contour_stride,
                        calibrate_frames=args.calibrate_frames if args.calibrate_shape else 0)
     results = track(gen(), job.cams, init, fs, ts, model=model, on_frame=on_frame,
                     shape_settings=ShapeSettings(segments=args.segments))

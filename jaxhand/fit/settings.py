@@ -261,7 +261,9 @@ class TrackSettings:
     ``calibrate_frames``: calibrate the hand's shape (:func:`jaxhand.fit.shape.calibrate_shape`)
     on the first this many tracked frames whose fit is an open hand, then go on with that
     profile (0: off); ``open_deg``: a fit is an open hand when none of the fingers' flexions
-    (MP, PIP, DIP) exceeds this (degrees)."""
+    (MP, PIP, DIP) exceeds this (degrees); ``contour_stride``: a warm-started frame's
+    coverage term uses every this-many-th contour sample of each view (1: all
+    ``N_CONTOUR``; a re-initialisation always uses all)."""
 
     smooth: float = 0.1
     curl: float = 0.12
@@ -274,11 +276,14 @@ class TrackSettings:
     prefetch: int = 1
     calibrate_frames: int = 0
     open_deg: float = 20.0
+    contour_stride: int = 1
 
     def __post_init__(self):
         if self.calibrate_frames < 0 or self.open_deg <= 0:
             raise FitError(f"TrackSettings: calibrate_frames must be >= 0 and open_deg > 0, got "
                            f"{self.calibrate_frames}, {self.open_deg}")
+        if not (isinstance(self.contour_stride, int) and 1 <= self.contour_stride <= 8):
+            raise FitError(f"TrackSettings: contour_stride must be an int in 1..8, got {self.contour_stride!r}")
         if self.steps < 1 or self.hyp_steps < 1:
             raise FitError(f"TrackSettings: steps and hyp_steps must be >= 1, got {self.steps}, {self.hyp_steps}")
         if not (0.0 <= self.curl < 1.0):

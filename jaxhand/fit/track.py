@@ -40,6 +40,7 @@ import dataclasses
 import time
 from typing import Callable, Iterable, NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -153,7 +154,7 @@ def track(frames: Iterable, cameras, init_pose, settings: FitSettings = FitSetti
         cov = p.cov
         reason = "first" if prev is None else ""
         if prev is not None:
-            res = fit_lm(model, p.field, prev, lm_warm, coverage=cov)
+            res = fit_lm(model, p.field, prev, lm_warm, coverage=_thinned(cov, ts.contour_stride))
             reason = _lost(res, prev, costs, ts)
         if reason:
             res = _reinit(model, p, prev, pose0, lm_full, cov, ts)
@@ -174,6 +175,13 @@ def track(frames: Iterable, cameras, init_pose, settings: FitSettings = FitSetti
         if on_frame is not None:
             on_frame(frame)
     return out
+
+
+def _thinned(cov, stride: int):
+    """``cov`` with every ``stride``-th contour sample of each view (the warm fit's)."""
+    if cov is None or stride == 1:
+        return cov
+    return eqx.tree_at(lambda c: c.points, cov, cov.points[:, ::stride])
 
 
 class _Calibration:
