@@ -168,6 +168,9 @@ def main(argv=None):
                     help="calibrate the hand's shape on the first K open frames inside tracking (0: off)")
     ap.add_argument("--contour-stride", type=int, default=TrackSettings().contour_stride,
                     help="a tracked frame's coverage term uses every k-th contour sample (TrackSettings.contour_stride)")
+    ap.add_argument("--smooth", type=float, default=TrackSettings().smooth, help="TrackSettings.smooth")
+    ap.add_argument("--steps", type=int, default=TrackSettings().steps, help="TrackSettings.steps (the polish)")
+    ap.add_argument("--hyp-steps", type=int, default=TrackSettings().hyp_steps, help="TrackSettings.hyp_steps")
     args = ap.parse_args(argv)
 
     cams = rig(args.rig)
@@ -183,7 +186,8 @@ def main(argv=None):
           f"{t_sil:.1f} ms a frame, not counted)")
 
     fs = FitSettings(level=args.level)
-    ts = TrackSettings(calibrate_frames=args.calibrate_frames, contour_stride=args.contour_stride)
+    ts = TrackSettings(calibrate_frames=args.calibrate_frames, contour_stride=args.contour_stride, smooth=args.smooth,
+                       steps=args.steps, hyp_steps=args.hyp_steps)
     # Warm-up: every path compiles (first-frame solve, warm solve, a re-initialisation).
     t0 = time.perf_counter()
     track([(str(k), masks[k]) for k in (0, 1, 2)], cams, _start(P), fs, ts, model=model)
@@ -234,7 +238,8 @@ def main(argv=None):
           "the frame rate is above 1000 / total)")
     if args.json:
         doc = {"n": args.n, "hand": args.hand, "calibrate_frames": args.calibrate_frames,
-               "contour_stride": args.contour_stride, "level": args.level, "views": len(cams), "compile_s": compile_s,
+               "contour_stride": args.contour_stride, "smooth": args.smooth, "steps": args.steps,
+               "hyp_steps": args.hyp_steps, "level": args.level, "views": len(cams), "compile_s": compile_s,
                "tracking": {k: {"fps": r["fps"], "n_reinit": r["n_reinit"], "err_mean_deg": float(r["err"].mean()),
                                 "err_p95_deg": float(np.percentile(r["err"], 95)), "tip_mean_mm": float(r["tip"].mean()),
                                 "median_ms": {s: float(np.median([t[s] for t in r["warm_times"]]))

@@ -81,7 +81,8 @@ def _parse(argv):
     ap.add_argument("--overlay", action="store_true", help="write <frame>_overlay.png (model outline over each view)")
     ap.add_argument("--track", action="store_true", help="fit the frames in order, each warm-started "
                     "from the previous one (see jaxhand.fit.track)")
-    ap.add_argument("--smooth", type=float, default=0.1, help="--track: temporal smoothness weight (per deg)")
+    ap.add_argument("--smooth", type=float, default=TrackSettings().smooth,
+                    help="--track: temporal smoothness weight (per deg)")
     ap.add_argument("--contour-stride", type=int, default=TrackSettings().contour_stride,
                     help="--track: a tracked frame's coverage term uses every k-th contour sample (1-8; 2: "
                          "faster tracked frames, slightly less accurate on foreign hands; docs/tracking.md)")
