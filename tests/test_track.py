@@ -174,3 +174,20 @@ def test_contour_stride_thins_the_warm_fits_samples_evenly(seq, cams4):
     for bad in (0, 9, 1.5):
         with pytest.raises(FitError, match="contour_stride"):
             TrackSettings(contour_stride=bad)
+
+
+def test_a_flipped_first_frame_is_recovered(seq, hand, cams4):
+    """The first frame is fitted as a single frame is (``fit_frame``): from a start turned
+    end for end, with the wrist free, the located starts find the hand, and the warm frames
+    after it follow. (The full solve alone stays turned, and the warm fits hold it.)"""
+    from jaxhand.geometry import matrix_to_rotvec, rotvecs_to_matrices_np
+
+    P, masks, start = seq
+    flipped = np.array(start, np.float64)
+    turn = rotvecs_to_matrices_np(np.radians([0.0, 0.0, 180.0]))
+    flipped[3:6] = matrix_to_rotvec(turn @ rotvecs_to_matrices_np(flipped[3:6]))
+    flipped = flipped.astype(np.float32)
+    out = track([(f"{k:02d}", m) for k, m in enumerate(masks[:3])], cams4, flipped, FitSettings(level=LEVEL),
+                TrackSettings(), model=hand)
+    tips = np.asarray(pose_errors(np.stack([f.result.pose for f in out]), P[:3], hand)["tip_mm"])
+    assert tips.max() < 5.0, tips

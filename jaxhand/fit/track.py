@@ -12,10 +12,13 @@ every frame (docs/tracking.md has the measurements).
 
 A frame is *lost* when the fit ended in NaN, its inside rate fell below ``lost_inside``,
 its cost exceeded ``lost_cost`` times the running median of the tracked frames, or a
-finger joint jumped more than ``lost_jump_deg``. A lost frame (and the first one) is
-re-initialised by the full multi-start solve from flat fingers at the last wrist pose; if
-that is still lost, also from the voxel model's principal axes
-(:func:`jaxhand.fit.init.init_from_voxels`), keeping the lower cost.
+finger joint jumped more than ``lost_jump_deg``. A lost frame is re-initialised by the
+full multi-start solve from flat fingers at the last wrist pose; if that is still lost,
+also from the voxel model's principal axes (:func:`jaxhand.fit.init.init_from_voxels`),
+keeping the lower cost. The first frame is fitted as a single frame is
+(:func:`jaxhand.fit.fit_frame` from ``init_pose``, with its located starts and restarts
+where the fit does not explain the silhouettes): on a hand that is not jaxhand's mesh a
+first fit in a wrong valley is held by the warm fits after it (docs/tracking.md).
 
 Carving and the distance field of the next frames run in a background thread while the
 current frame is fitted (``prefetch``), so the stages overlap where cores are free.
@@ -46,7 +49,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..hand import HandModel, default_hand
-from .api import carve_and_field, elapsed_ms, hand_centre
+from .api import carve_and_field, elapsed_ms, fit_frame, hand_centre
 from .coverage import make_coverage
 from .init import init_from_voxels
 from .lm import fit_lm
@@ -129,10 +132,10 @@ def track(frames: Iterable, cameras, init_pose, settings: FitSettings = FitSetti
           on_frame: Callable[[TrackFrame], None] | None = None,
           shape_settings: ShapeSettings | None = None) -> list[TrackFrame]:
     """Fit ``frames`` in order: an iterable of ``(name, masks)`` or ``(name, masks,
-    silhouettes_ms)``, masks (N, H, W) per frame. The first frame (and every lost one) is
-    fitted with the full multi-start LM of ``settings.lm`` from ``init_pose`` (31,) (later:
-    flat fingers at the last wrist pose); the others warm-start from the previous pose
-    (see the module). Always the ``lm`` method. Returns one :class:`TrackFrame` per frame;
+    silhouettes_ms)``, masks (N, H, W) per frame. The first frame is fitted by
+    :func:`jaxhand.fit.fit_frame` from ``init_pose`` (31,), every lost one by the full
+    multi-start LM of ``settings.lm`` from flat fingers at the last wrist pose; the others
+    warm-start from the previous pose (see the module). Always the ``lm`` method. Returns one :class:`TrackFrame` per frame;
     ``on_frame`` is called with each as soon as it is fitted. ``shape_settings``: the
     calibration's settings when ``tsettings.calibrate_frames`` > 0 (its wrist is free as
     the tracker's)."""
@@ -156,8 +159,10 @@ def track(frames: Iterable, cameras, init_pose, settings: FitSettings = FitSetti
         if prev is not None:
             res = fit_lm(model, p.field, prev, lm_warm, coverage=_thinned(cov, ts.contour_stride))
             reason = _lost(res, prev, costs, ts)
-        if reason:
-            res = _reinit(model, p, prev, pose0, lm_full, cov, ts)
+        if prev is None:
+            res = _first(model, p, pose0, settings, lm_full, cameras)
+        elif reason:
+            res = _reinit(model, p, prev, lm_full, cov, ts)
         else:
             costs.append(float(res.trace_cost[-1]))
         jax.block_until_ready(res.pose)
@@ -229,16 +234,22 @@ def _lost(res: FitResult, prev, costs, ts: TrackSettings) -> str:
     return ""
 
 
-def _reinit(model, p: _Prepared, prev, pose0, lm_full, cov, ts: TrackSettings) -> FitResult:
-    """The full multi-start solve from flat fingers at the last wrist pose (``pose0`` on
-    the first frame); if still below ``lost_inside``, also from the voxel model."""
-    if prev is None:
-        start = pose0
-    else:
-        start = np.zeros_like(prev)
-        start[WRIST_SLICE] = prev[WRIST_SLICE]
+def _first(model, p: _Prepared, pose0, settings: FitSettings, lm_full, cameras) -> FitResult:
+    """The first frame, fitted as a single frame is (:func:`jaxhand.fit.fit_frame` from
+    ``pose0``, on the model's side): where that fit does not explain the silhouettes, the
+    located starts and the restarts get their chance, so the sequence does not start in a
+    wrong valley that the warm fits then hold."""
+    res, _ = fit_frame(p.masks, cameras, pose0, dataclasses.replace(settings, lm=lm_full, side=None), model=model)
+    return res
+
+
+def _reinit(model, p: _Prepared, prev, lm_full, cov, ts: TrackSettings) -> FitResult:
+    """A lost frame: the full multi-start solve from flat fingers at the last wrist pose;
+    if still below ``lost_inside``, also from the voxel model."""
+    start = np.zeros_like(prev)
+    start[WRIST_SLICE] = prev[WRIST_SLICE]
     res = fit_lm(model, p.field, start, lm_full, coverage=cov)
-    if prev is not None and (not res.ok or float(res.inside_rate) < ts.lost_inside) and ts.free_wrist:
+    if (not res.ok or float(res.inside_rate) < ts.lost_inside) and ts.free_wrist:
         alt = fit_lm(model, p.field, init_from_voxels(p.vm, model, p.field, lm_full, coverage=cov),
                      lm_full, coverage=cov)
         if alt.ok and (not res.ok or float(alt.trace_cost[-1]) < float(res.trace_cost[-1])):
