@@ -171,6 +171,8 @@ def main(argv=None):
     ap.add_argument("--smooth", type=float, default=TrackSettings().smooth, help="TrackSettings.smooth")
     ap.add_argument("--steps", type=int, default=TrackSettings().steps, help="TrackSettings.steps (the polish)")
     ap.add_argument("--hyp-steps", type=int, default=TrackSettings().hyp_steps, help="TrackSettings.hyp_steps")
+    ap.add_argument("--open-deg", type=float, default=TrackSettings().open_deg,
+                    help="TrackSettings.open_deg: a frame is open for the calibration below this flexion")
     args = ap.parse_args(argv)
 
     cams = rig(args.rig)
@@ -187,7 +189,7 @@ def main(argv=None):
 
     fs = FitSettings(level=args.level)
     ts = TrackSettings(calibrate_frames=args.calibrate_frames, contour_stride=args.contour_stride, smooth=args.smooth,
-                       steps=args.steps, hyp_steps=args.hyp_steps)
+                       steps=args.steps, hyp_steps=args.hyp_steps, open_deg=args.open_deg)
     # Warm-up: every path compiles (first-frame solve, warm solve, a re-initialisation).
     t0 = time.perf_counter()
     track([(str(k), masks[k]) for k in (0, 1, 2)], cams, _start(P), fs, ts, model=model)
@@ -239,7 +241,7 @@ def main(argv=None):
     if args.json:
         doc = {"n": args.n, "hand": args.hand, "calibrate_frames": args.calibrate_frames,
                "contour_stride": args.contour_stride, "smooth": args.smooth, "steps": args.steps,
-               "hyp_steps": args.hyp_steps, "level": args.level, "views": len(cams), "compile_s": compile_s,
+               "hyp_steps": args.hyp_steps, "open_deg": args.open_deg, "level": args.level, "views": len(cams), "compile_s": compile_s,
                "tracking": {k: {"fps": r["fps"], "n_reinit": r["n_reinit"], "err_mean_deg": float(r["err"].mean()),
                                 "err_p95_deg": float(np.percentile(r["err"], 95)), "tip_mean_mm": float(r["tip"].mean()),
                                 "median_ms": {s: float(np.median([t[s] for t in r["warm_times"]]))
