@@ -42,7 +42,7 @@ from .init import locate
 from .quality import assess
 from .pose import FINGER_DOFS
 from .result import pose_errors
-from .settings import METHODS, OBJECTIVES, SEGMENT_MODES, SIDES, TrackSettings
+from .settings import MAX_CONTOUR_STRIDE, METHODS, OBJECTIVES, SEGMENT_MODES, SIDES, TrackSettings
 from .shape import ShapeSettings, calibrate_from_starts, describe, unknown_base_starts
 from .track import track
 
@@ -84,8 +84,9 @@ def _parse(argv):
     ap.add_argument("--smooth", type=float, default=TrackSettings().smooth,
                     help="--track: temporal smoothness weight (per deg)")
     ap.add_argument("--contour-stride", type=int, default=TrackSettings().contour_stride,
-                    help="--track: a tracked frame's coverage term uses every k-th contour sample (1-8; 2: "
-                         "faster tracked frames, slightly less accurate on foreign hands; docs/tracking.md)")
+                    help=f"--track: a tracked frame's coverage term uses every k-th contour sample "
+                         f"(1-{MAX_CONTOUR_STRIDE}; 2: faster tracked frames, slightly less accurate on foreign hands; "
+                         "docs/tracking.md)")
     ap.add_argument("--hand", default=None, metavar="PROFILE",
                     help="fit with the hand of a profile JSON (written by --calibrate-shape; docs/hand_shape.md)")
     ap.add_argument("--calibrate-shape", action="store_true",
@@ -143,8 +144,8 @@ def _check_flags(args):
                            "is built from the octree, so its level can be at most the octree's")
     if args.smooth < 0:
         raise JaxhandError(f"--smooth {args.smooth}: must be >= 0")
-    if not 1 <= args.contour_stride <= 8:
-        raise JaxhandError(f"--contour-stride {args.contour_stride}: must be in 1..8")
+    if not 1 <= args.contour_stride <= MAX_CONTOUR_STRIDE:
+        raise JaxhandError(f"--contour-stride {args.contour_stride}: must be in 1..{MAX_CONTOUR_STRIDE}")
     writable_folder(args.out, "--out")
 
 

@@ -19,8 +19,9 @@ import dataclasses
 from ..camera import WORKSPACE_SIZE_MM
 from ..errors import FitError
 
-__all__ = ["METHODS", "OBJECTIVES", "FORCES", "SEGMENT_MODES", "SIDES", "needs_coverage", "PaperSettings",
-           "LMSettings", "InitSettings", "QualityThresholds", "FitSettings", "TrackSettings", "ShapeSettings"]
+__all__ = ["METHODS", "OBJECTIVES", "FORCES", "SEGMENT_MODES", "SIDES", "MAX_CONTOUR_STRIDE", "needs_coverage",
+           "PaperSettings", "LMSettings", "InitSettings", "QualityThresholds", "FitSettings", "TrackSettings",
+           "ShapeSettings"]
 
 #: The fitting methods, as named in settings, configs and the command line.
 METHODS = ("paper", "lm")
@@ -247,6 +248,10 @@ class FitSettings:
             raise FitError(f"field_level must be in 1..level ({self.level}), got {self.field_level}")
 
 
+#: The largest ``TrackSettings.contour_stride`` (every 8th of the ``N_CONTOUR`` samples).
+MAX_CONTOUR_STRIDE = 8
+
+
 @dataclasses.dataclass(frozen=True)
 class TrackSettings:
     """Settings of :func:`jaxhand.fit.track.track`. ``smooth``: weight of the temporal term
@@ -282,8 +287,9 @@ class TrackSettings:
         if self.calibrate_frames < 0 or self.open_deg <= 0:
             raise FitError(f"TrackSettings: calibrate_frames must be >= 0 and open_deg > 0, got "
                            f"{self.calibrate_frames}, {self.open_deg}")
-        if not (isinstance(self.contour_stride, int) and 1 <= self.contour_stride <= 8):
-            raise FitError(f"TrackSettings: contour_stride must be an int in 1..8, got {self.contour_stride!r}")
+        if not (isinstance(self.contour_stride, int) and 1 <= self.contour_stride <= MAX_CONTOUR_STRIDE):
+            raise FitError(f"TrackSettings: contour_stride must be an int in 1..{MAX_CONTOUR_STRIDE}, got "
+                           f"{self.contour_stride!r}")
         if self.steps < 1 or self.hyp_steps < 1:
             raise FitError(f"TrackSettings: steps and hyp_steps must be >= 1, got {self.steps}, {self.hyp_steps}")
         if not (0.0 <= self.curl < 1.0):

@@ -135,10 +135,10 @@ def track(frames: Iterable, cameras, init_pose, settings: FitSettings = FitSetti
     silhouettes_ms)``, masks (N, H, W) per frame. The first frame is fitted by
     :func:`jaxhand.fit.fit_frame` from ``init_pose`` (31,), every lost one by the full
     multi-start LM of ``settings.lm`` from flat fingers at the last wrist pose; the others
-    warm-start from the previous pose (see the module). Always the ``lm`` method. Returns one :class:`TrackFrame` per frame;
-    ``on_frame`` is called with each as soon as it is fitted. ``shape_settings``: the
-    calibration's settings when ``tsettings.calibrate_frames`` > 0 (its wrist is free as
-    the tracker's)."""
+    warm-start from the previous pose (see the module). Always the ``lm`` method. Returns
+    one :class:`TrackFrame` per frame; ``on_frame`` is called with each as soon as it is
+    fitted. ``shape_settings``: the calibration's settings when
+    ``tsettings.calibrate_frames`` > 0 (its wrist is free as the tracker's)."""
     model = model or default_hand()
     pose0 = np.asarray(check_pose(init_pose, "init_pose"), np.float32)
     ts = tsettings
@@ -155,16 +155,15 @@ def track(frames: Iterable, cameras, init_pose, settings: FitSettings = FitSetti
     for p in _prepared_frames(frames, cameras, settings, ts.prefetch, centre):
         t0 = time.perf_counter()
         cov = p.cov
-        reason = "first" if prev is None else ""
-        if prev is not None:
+        if prev is None:
+            res, reason = _first(model, p, pose0, settings, lm_full, cameras), "first"
+        else:
             res = fit_lm(model, p.field, prev, lm_warm, coverage=_thinned(cov, ts.contour_stride))
             reason = _lost(res, prev, costs, ts)
-        if prev is None:
-            res = _first(model, p, pose0, settings, lm_full, cameras)
-        elif reason:
-            res = _reinit(model, p, prev, lm_full, cov, ts)
-        else:
-            costs.append(float(res.trace_cost[-1]))
+            if reason:
+                res = _reinit(model, p, prev, lm_full, cov, ts)
+            else:
+                costs.append(float(res.trace_cost[-1]))
         jax.block_until_ready(res.pose)
         times = dict(p.times, fit=elapsed_ms(t0))
         prev = np.asarray(res.pose, np.float32)
