@@ -21,7 +21,7 @@ import numpy as np
 from jaxhand.camera import rig
 from jaxhand.capture import read_capture, write_capture
 from jaxhand.geometry import matrix_to_rotvec, rotvecs_to_matrices_np
-from jaxhand.hand import DOF_INDEX, TIP_NAMES
+from jaxhand.hand import DOF_INDEX, FINGERS, TIP_NAMES
 from jaxhand.sim import base_pose, named_pose, random_poses
 from jaxhand.truth import POSE_UNITS, pose_to_dict
 
@@ -94,9 +94,59 @@ def global_pose(pose, seed: int, *, turn_deg: float = 35.0, move_mm: float = 25.
     return out.astype(np.float32)
 
 
+def procedural_hand(name: str):
+    """``(hand, seed, side)`` of a ``procedural<seed>-<right|left>`` name (``ValueError``
+    for another)."""
+    seed, side = name[len("procedural"):].split("-")
+    return PH.ProceduralHand(PH.sample_shape(int(seed), side)), int(seed), side
+
+
 def _procedural(case: Case):
-    seed = int(case.hand[len("procedural"):].split("-")[0])
-    return PH.ProceduralHand(PH.sample_shape(seed, case.side)), seed
+    return procedural_hand(case.hand)[:2]
+
+
+class Foreign:
+    """One foreign hand behind one interface: ``name``, ``side``, ``masks(pose)``,
+    ``tips(pose)`` (5, 3) world mm; ``lengths`` the digit lengths (mm) and ``joints(pose)``
+    the knuckles and the thumb's CM (5, 3) world mm (index..little, thumb) where known
+    (procedural hands), else ``None``; ``close()`` frees a robot hand's renderer. A name
+    that is neither a procedural nor a robot hand's raises ``ValueError``."""
+
+    def __init__(self, name: str, cams):
+        self.name, self.cams = name, cams
+        if name.startswith("procedural"):
+            self.hand, _, self.side = procedural_hand(name)
+            self.robot = None
+            self.lengths = self.hand.true_lengths()
+        else:
+            self.robot = RH.RobotHand(name, cams)
+            self.side, self.lengths = self.robot.side, None
+
+    def masks(self, pose):
+        if self.robot is None:
+            return self.hand.masks(pose, self.cams)
+        self.robot.set_pose(pose, DOF_INDEX)
+        return self.robot.masks()
+
+    def tips(self, pose):
+        if self.robot is None:
+            return self.hand.fingertips(pose)
+        self.robot.set_pose(pose, DOF_INDEX)
+        return self.robot.fingertips()
+
+    def joints(self, pose):
+        """At an open pose (no CM flexion): the knuckles and the thumb's CM, world mm."""
+        if self.robot is not None:
+            return None
+        s = self.hand.shape
+        A = rotvecs_to_matrices_np(np.asarray(pose[3:6], np.float64)) @ np.diag([1.0, -1.0 if self.side == "left"
+                                                                               else 1.0, 1.0])
+        pts = np.stack([s.mp[f] for f in FINGERS] + [s.thumb_cm])
+        return pts @ A.T + np.asarray(pose[:3], np.float64)
+
+    def close(self):
+        if self.robot is not None:
+            self.robot.close()
 
 
 def render_case(case: Case, poses=POSES):

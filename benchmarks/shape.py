@@ -36,13 +36,12 @@ import numpy as np
 from jaxhand.camera import rig
 from jaxhand.fit import FitSettings, LMSettings, fit_frame, pose_errors
 from jaxhand.fit.shape import ShapeSettings, calibrate_shape
-from jaxhand.geometry import rotvecs_to_matrices_np
-from jaxhand.hand import DOF_INDEX, FINGERS, HandShape, build_hand, default_hand, fingertips, joint_positions
+from jaxhand.hand import FINGERS, HandShape, build_hand, default_hand, fingertips, joint_positions
 from jaxhand.hand.profile import hand_dims
 from jaxhand.sim import base_pose, named_pose, random_poses, render_silhouettes
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import procedural_hands as PH  # noqa: E402
+import foreign_cases as FC  # noqa: E402
 import robot_hands as RH  # noqa: E402
 
 DIGITS = ("thumb",) + FINGERS
@@ -109,53 +108,13 @@ def foreign_pose(name: str) -> np.ndarray:
     return named_pose(name)
 
 
-class Foreign:
-    """One foreign hand behind one interface: ``name``, ``side``, ``masks(pose)``,
-    ``tips(pose)`` (5, 3) world mm; ``lengths`` the digit lengths (mm) and ``joints(pose)``
-    the knuckles and the thumb's CM (5, 3) world mm (index..little, thumb) where known
-    (procedural hands), else ``None``."""
-
-    def __init__(self, name: str, cams):
-        self.name, self.cams = name, cams
-        if name.startswith("procedural"):
-            seed, side = name[len("procedural"):].split("-")
-            self.hand = PH.ProceduralHand(PH.sample_shape(int(seed), side))
-            self.side, self.robot = side, None
-            self.lengths = self.hand.true_lengths()
-        else:
-            self.robot = RH.RobotHand(name, cams)
-            self.side, self.lengths = self.robot.side, None
-
-    def masks(self, pose):
-        if self.robot is None:
-            return self.hand.masks(pose, self.cams)
-        self.robot.set_pose(pose, DOF_INDEX)
-        return self.robot.masks()
-
-    def tips(self, pose):
-        if self.robot is None:
-            return self.hand.fingertips(pose)
-        self.robot.set_pose(pose, DOF_INDEX)
-        return self.robot.fingertips()
-
-    def joints(self, pose):
-        """At an open pose (no CM flexion): the knuckles and the thumb's CM, world mm."""
-        if self.robot is not None:
-            return None
-        s = self.hand.shape
-        A = rotvecs_to_matrices_np(np.asarray(pose[3:6], np.float64)) @ np.diag([1.0, -1.0 if self.side == "left"
-                                                                               else 1.0, 1.0])
-        pts = np.stack([s.mp[f] for f in FINGERS] + [s.thumb_cm])
-        return pts @ A.T + np.asarray(pose[:3], np.float64)
-
-
 def _model_joints(model, pose) -> np.ndarray:
     J = np.asarray(joint_positions(model, jnp.asarray(pose, jnp.float32)))
     bn = model.bone_names
     return J[[bn.index(f"{f}_prox") for f in FINGERS] + [bn.index("thumb_cm")]]
 
 
-def _fit_tips(hand: Foreign, model, fs, poses, masks):
+def _fit_tips(hand: FC.Foreign, model, fs, poses, masks):
     """Per pose the fitted pose and the fingertip errors (5,) mm of ``model``'s fit."""
     out = []
     for q, m in zip(poses, masks):
@@ -165,7 +124,7 @@ def _fit_tips(hand: Foreign, model, fs, poses, masks):
     return out
 
 
-def foreign_case(hand: Foreign, fs, settings=ShapeSettings()) -> dict:
+def foreign_case(hand: FC.Foreign, fs, settings=ShapeSettings()) -> dict:
     """Calibrate ``hand`` from its open frame, then fit the open hand and
     :data:`FOREIGN_POSES` with the calibrated and the default model."""
     names = ("open",) + FOREIGN_POSES
@@ -217,7 +176,7 @@ def foreign(args, cams):
           "calibration from one open-hand frame")
     rows = {}
     for name in names:
-        rows[name] = c = foreign_case(Foreign(name, cams), fs)
+        rows[name] = c = foreign_case(FC.Foreign(name, cams), fs)
         _print_case(name, c)
     proc = [c for n, c in rows.items() if n.startswith("procedural")]
     for key in ("calibrated", "default"):

@@ -11,9 +11,10 @@ tracked end to end (carve -> field -> warm-started fit) and cold-fitted frame by
 procedural foreign hand ``procedural<seed>-<right|left>`` (benchmarks/procedural_hands.py:
 its own proportions and surface, rendered from its own mesh) or a robot hand rendered by
 MuJoCo (``inspire_right`` ...; benchmarks/robot_hands.py, after ``bash
-benchmarks/setup_foreign.sh``), tracked with the default model of its side; ``--calibrate-frames K`` calibrates the hand's shape on the first K open frames
-inside tracking (``TrackSettings.calibrate_frames``) and tracks the rest with that profile.
-On a foreign hand the fingertip errors are against that hand's own fingertips.
+benchmarks/setup_foreign.sh``), tracked with the default model of its side;
+``--calibrate-frames K`` calibrates the hand's shape on the first K open frames inside
+tracking (``TrackSettings.calibrate_frames``) and tracks the rest with that profile. On a
+foreign hand the fingertip errors are against that hand's own fingertips.
 
 Prints frames/s, the per-stage medians in the layout of the paper's Table 1, the
 re-initialisations, and joint / fingertip errors of tracking against cold fitting of the
@@ -37,11 +38,11 @@ from jaxhand.fit import FitSettings, fit_frame, pose_errors
 from jaxhand.fit.track import TrackSettings, track
 from jaxhand.fit.api import hands_for
 from jaxhand.fit.result import batch_fingertips
-from jaxhand.hand import DOF_INDEX, default_hand
+from jaxhand.hand import default_hand
 from jaxhand.sim import render_silhouettes, sequence_poses
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import procedural_hands as PH  # noqa: E402
+import foreign_cases as FC  # noqa: E402
 import robot_hands as RH  # noqa: E402  (MuJoCo is imported only for a robot hand)
 
 STAGES = (("silhouettes / capture", ("silhouettes",)),
@@ -51,30 +52,22 @@ STAGES = (("silhouettes / capture", ("silhouettes",)),
 
 def _scene(name: str, cams, P):
     """``(model, masks per frame, true fingertips (n, 5, 3) mm or None)``: ``own`` renders
-    jaxhand's default mesh (its tips are the model's); ``procedural<seed>-<side>`` a foreign
-    hand, tracked with the default model of its side."""
+    jaxhand's default mesh (its tips are the model's); otherwise a foreign hand
+    (``foreign_cases.Foreign``: procedural or robot), tracked with the default model of its
+    side."""
     if name == "own":
         model = default_hand()
         render_silhouettes(model, P[0], cams)  # compile the renderer before the timed frames
         return model, [render_silhouettes(model, p, cams) for p in P], None
-    if name in RH.HANDS:
-        robot = RH.RobotHand(name, cams)
-        masks, tips = [], []
-        try:
-            for p in P:
-                robot.set_pose(p, DOF_INDEX)
-                masks.append(robot.masks())
-                tips.append(robot.fingertips())
-        finally:
-            robot.close()
-        return hands_for(FitSettings(side=robot.side))[0], masks, np.stack(tips)
     try:
-        seed, side = name[len("procedural"):].split("-")
-        hand = PH.ProceduralHand(PH.sample_shape(int(seed), side))
+        hand = FC.Foreign(name, cams)
     except ValueError:
         raise SystemExit(f"--hand: 'own', 'procedural<seed>-<right|left>' or one of {RH.HANDS}, got {name!r}")
-    model = hands_for(FitSettings(side=side))[0]
-    return model, [hand.masks(p, cams) for p in P], np.stack([hand.fingertips(p) for p in P])
+    try:
+        masks, tips = [hand.masks(p) for p in P], np.stack([hand.tips(p) for p in P])
+    finally:
+        hand.close()
+    return hands_for(FitSettings(side=hand.side))[0], masks, tips
 
 
 def _models(out, model):
@@ -95,10 +88,11 @@ def _errors(models, poses, truth, true_tips=None):
     e = pose_errors(poses, np.asarray(truth), models[0])
     if true_tips is None and all(m is models[0] for m in models):
         return np.asarray(e["mean_deg"]), np.asarray(e["tip_mm"])
-    tips = np.stack([np.asarray(batch_fingertips(m, poses[k:k + 1]))[0] for k, m in enumerate(models)])
+    def drawn(P):  # each pose's fingertips, drawn by its frame's model
+        return np.stack([np.asarray(batch_fingertips(m, np.asarray(P)[k:k + 1]))[0] for k, m in enumerate(models)])
+    tips = drawn(poses)
     if true_tips is None:
-        true_tips = np.stack([np.asarray(batch_fingertips(m, np.asarray(truth)[k:k + 1], ))[0]
-                              for k, m in enumerate(models)])
+        true_tips = drawn(truth)
     return np.asarray(e["mean_deg"]), np.linalg.norm(tips - true_tips, axis=-1).mean(-1)
 
 
@@ -135,7 +129,8 @@ def run_track(model, cams, masks, truth, fs, ts, label, true_tips=None):
     cal = [f for f in out if f.shape is not None]
     if cal:
         c = cal[0]
-        print(f"  calibrated inside tracking after frame {c.name} (on {list(c.shape.profile.calibration['frame_names'])}),"
+        on = list(c.shape.profile.calibration["frame_names"])
+        print(f"  calibrated inside tracking after frame {c.name} (on {on}),"
               f" {c.result.time_ms.get('calibrate', 0.0) / 1e3:.1f} s; frames after it: joint error mean "
               f"{err[int(c.name) + 1:].mean():.2f} deg, fingertips mean {tip[int(c.name) + 1:].mean():.2f} mm")
     elif ts.calibrate_frames:
@@ -167,7 +162,8 @@ def main(argv=None):
     ap.add_argument("--calibrate-frames", type=int, default=0,
                     help="calibrate the hand's shape on the first K open frames inside tracking (0: off)")
     ap.add_argument("--contour-stride", type=int, default=TrackSettings().contour_stride,
-                    help="a tracked frame's coverage term uses every k-th contour sample (TrackSettings.contour_stride)")
+                    help="a tracked frame's coverage term uses every k-th contour sample "
+                         "(TrackSettings.contour_stride)")
     ap.add_argument("--smooth", type=float, default=TrackSettings().smooth, help="TrackSettings.smooth")
     ap.add_argument("--steps", type=int, default=TrackSettings().steps, help="TrackSettings.steps (the polish)")
     ap.add_argument("--hyp-steps", type=int, default=TrackSettings().hyp_steps, help="TrackSettings.hyp_steps")
