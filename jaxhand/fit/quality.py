@@ -112,7 +112,7 @@ _SQUARE = np.ones((3, 3), np.uint8)
 _CROSS = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
 
 
-def _unexplained_mm(mask, hand, stub, mm_per_px: float) -> float:
+def _unexplained_mm(mask, hand, stub, mm_px: float) -> float:
     """How deep the mask's largest part that the model leaves uncovered is (mm): the
     ``UNEXPLAINED_RANK``-th largest distance of an uncovered mask pixel from the hand's
     silhouette, along paths inside the mask (the hand grown one sampled pixel at a time
@@ -138,7 +138,7 @@ def _unexplained_mm(mask, hand, stub, mm_per_px: float) -> float:
         return 0.0
     reach = hand.astype(np.uint8)
     size = int(np.count_nonzero(reach))
-    n_max = int(np.ceil(UNEXPLAINED_CAP_MM / mm_per_px))
+    n_max = int(np.ceil(UNEXPLAINED_CAP_MM / mm_px))
     for n in range(1, n_max + 1):
         reach = cv2.dilate(reach, _CROSS if n % 2 else _SQUARE) & allowed
         grown = int(np.count_nonzero(reach))
@@ -146,11 +146,11 @@ def _unexplained_mm(mask, hand, stub, mm_per_px: float) -> float:
             # What is left lies in a part of the mask apart from the hand: its straight distance.
             d = d_hand[left]
             return min(UNEXPLAINED_CAP_MM, float(np.partition(d, d.size - UNEXPLAINED_RANK)[d.size - UNEXPLAINED_RANK])
-                       * mm_per_px)
+                       * mm_px)
         size = grown
         left &= reach == 0
         if np.count_nonzero(left) < UNEXPLAINED_RANK:
-            return min(UNEXPLAINED_CAP_MM, n * mm_per_px)
+            return min(UNEXPLAINED_CAP_MM, n * mm_px)
     return UNEXPLAINED_CAP_MM
 
 
@@ -168,8 +168,7 @@ def view_agreement(model: HandModel, pose, masks, cameras: Sequence[Camera], *, 
     hand = _silhouettes(verts, model.faces, cameras, step)
     if forearm:
         stub = _silhouettes(*forearm_stub(model, pose), cameras, step) & ~hand
-        kernel = np.ones((3, 3), np.uint8)
-        stub = np.stack([cv2.dilate(s.astype(np.uint8), kernel) > 0 for s in stub]) & ~hand
+        stub = np.stack([cv2.dilate(s.astype(np.uint8), _SQUARE) > 0 for s in stub]) & ~hand
     else:
         stub = np.zeros_like(hand)
     mm_px = step * np.asarray(mm_per_px(cameras, np.asarray(verts, np.float64).mean(axis=0)), np.float64)
