@@ -28,6 +28,7 @@ from jaxhand.fit.settings import QualityThresholds  # noqa: E402
 from jaxhand.fit.quality import QUALITY_FLAGS, assess  # noqa: E402
 from jaxhand.geometry import matrix_to_rotvec, rotvecs_to_matrices_np  # noqa: E402
 from jaxhand.hand import DOF_INDEX, default_hand, fingertips  # noqa: E402
+from jaxhand.parallel import threads  # noqa: E402
 from jaxhand.sim import base_pose, make_truth, named_pose, render_silhouettes  # noqa: E402
 
 
@@ -155,9 +156,14 @@ def test_a_flipped_start_is_recovered_or_flagged(cams):
         err = _tip_error(res, true_tips).mean()
         assert (res.quality.flag == "good" and err < 10.0) or res.quality.flag == "failed", (res.quality, err)
         assert res.quality.flag != "good" or err < 10.0
-    # Without a start, the global initialisation finds the hand.
-    res, _ = fit_frame(masks, cams, None, FitSettings(side="right"), model=hand)
+    # Without a start, the global initialisation finds the hand; its starts and the fits
+    # from them run side by side on two threads, and give what one thread gives, bit for bit.
+    with threads(2):
+        res, _ = fit_frame(masks, cams, None, FitSettings(side="right"), model=hand)
     assert res.quality.flag == "good" and _tip_error(res, true_tips).mean() < 4.0
+    with threads(1):
+        one, _ = fit_frame(masks, cams, None, FitSettings(side="right"), model=hand)
+    assert np.array_equal(np.asarray(one.pose), np.asarray(res.pose)) and one.quality == res.quality
 
 
 def test_one_pixel_erosion_moves_the_fingertips_little(cams):

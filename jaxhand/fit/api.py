@@ -28,6 +28,7 @@ from ..errors import CarveError, FitError
 from ..field import build_field
 from ..hand import HandModel, default_hand, mirror_hand, skin
 from ..cpu_options import FITTER_OPTIONS
+from ..parallel import thread_map
 from ..program_cache import cached_jit
 from .coverage import make_coverage
 from .init import locate, restart_starts, straightened_starts
@@ -256,21 +257,34 @@ def _restarted(best: FitResult, hands, field, cov, masks, cameras, settings: Fit
 
 def _fit_starts(starts, field, cov, masks, cameras, settings: FitSettings, times, cons=None) -> FitResult:
     """The method from every ``(hand, start)``; the fit that explains the silhouettes best,
-    with its quality report. Fit and quality times are added into ``times``."""
-    best = None
-    for hand, p0 in starts:
-        t0 = time.perf_counter()
+    with its quality report. The fits run side by side (:func:`jaxhand.parallel.thread_map`;
+    the quality reports, NumPy and OpenCV work, one after the other); the wall times of
+    both are added into ``times``. The best is chosen in the starts' order, so the threads
+    change no result."""
+
+    def fit(item):
+        hand, p0 = item
         if settings.method == "paper":
             res = fit_paper(hand, field, p0, settings.paper)
         else:
             res = fit_lm(hand, field, p0, settings.lm, coverage=cov)
         jax.block_until_ready(res.pose)
-        times["fit"] += elapsed_ms(t0)
-        t0 = time.perf_counter()
+        return res
+
+    def rated(item):
+        (hand, _), res = item
         q = assess(hand, np.asarray(res.pose), masks, cameras, ok=bool(res.ok), thresholds=settings.quality,
                    consistency=cons)
-        times["quality"] += elapsed_ms(t0)
-        res = dataclasses.replace(res, quality=q, side=hand.side)
+        return dataclasses.replace(res, quality=q, side=hand.side)
+
+    t0 = time.perf_counter()
+    results = thread_map(fit, starts, key=("fit_frame", settings.method, settings, np.shape(masks)))
+    times["fit"] += elapsed_ms(t0)
+    t0 = time.perf_counter()
+    results = [rated(item) for item in zip(starts, results)]
+    times["quality"] += elapsed_ms(t0)
+    best = None
+    for res in results:
         if _better(res, best):
             best = res
     return best

@@ -34,6 +34,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 from ..cpu_options import top_level_jit
 from ..errors import FitError
 from ..hand import N_DOF, HandModel
+from ..parallel import thread_map
 from .coverage import empty_coverage
 from .lm import fit_lm, lm_core
 from .paper import fit_paper, paper_core
@@ -121,14 +122,18 @@ def vmapped_core(model, fields, poses, coverages, *, method: str, settings):
 
 
 def _loop(model, fields, F, P0, coverages, C, method, ms, need_cov) -> BatchFitResult:
-    rs = []
-    for i in range(len(P0)):
+    def one(i):
         f = fields[i] if isinstance(fields, (list, tuple)) else _take(F, i)
         if method == "paper":
-            rs.append(fit_paper(model, f, P0[i], ms))
+            r = fit_paper(model, f, P0[i], ms)
         else:
             cov = (coverages[i] if isinstance(coverages, (list, tuple)) else _take(C, i)) if need_cov else None
-            rs.append(fit_lm(model, f, P0[i], ms, coverage=cov))
+            r = fit_lm(model, f, P0[i], ms, coverage=cov)
+        jax.block_until_ready(r.pose)
+        return r
+
+    # The frames side by side on the CPU's threads (each fit is what it is alone).
+    rs = thread_map(one, range(len(P0)), key=("fit_batch", method, ms, jax.tree.structure(F), F.sdf.shape[1:]))
     st = lambda a: jnp.stack([getattr(r, a) for r in rs])  # noqa: E731
     return BatchFitResult(st("pose"), st("trace_pose"), st("trace_cost"), st("trace_inside"), st("iterations"),
                           jnp.asarray([r.status == "converged" for r in rs]), jnp.asarray([r.ok for r in rs]),

@@ -34,6 +34,7 @@ import optimistix as optx
 from ..cpu_options import FITTER_OPTIONS
 from ..errors import FitError
 from ..field import Field
+from ..parallel import thread_map
 from ..program_cache import cached_jit
 from ..tracing import is_traced
 from ..hand import DIGITS, HandModel, skin
@@ -206,11 +207,16 @@ def _solve_starts(model, field, starts, n, prior, cover, settings, length, cap):
     outputs; called eagerly: one call of :func:`solve_jit` each, a list of K outputs, the
     last one repeated after the n-th (on the CPU the starts one by one are faster than a
     batch, where a finished start keeps computing until the last one ends, and they share
-    the polish's compiled program)."""
+    the polish's compiled program), side by side on the CPU's threads
+    (:func:`jaxhand.parallel.thread_map`: the same outputs as one after the other)."""
     if is_traced(starts):
         return jax.vmap(lambda s0: solve_jit(model, field, s0, prior, cover, settings, length, cap))(starts)
     rows = np.asarray(starts)  # one transfer: each eager slice of a device array is a dispatch (~0.12 ms)
-    outs = [solve_jit(model, field, rows[i], prior, cover, settings, length, cap) for i in range(n)]
+
+    def one(i):  # blocks: the thread holds the solve until it is done (jaxhand.parallel)
+        return jax.block_until_ready(solve_jit(model, field, rows[i], prior, cover, settings, length, cap))
+
+    outs = thread_map(one, range(n), key=("solve", settings, length, cover.outside.shape, model.verts.shape))
     return outs + [outs[-1]] * (int(starts.shape[0]) - n)
 
 
