@@ -14,7 +14,9 @@ from the cache, is reported apart in the last column):
   ``residuals_and_jacobian``) and one LM step: the compiled solve (``solve_jit``) run for
   ``1`` and ``1 + K`` steps from the same start, ``(t(1 + K) - t(1)) / K``;
 * the default cold frame (``fit_frame``: view check, carve, field, coverage, fit, quality), from the
-  base pose, its own time breakdown beside;
+  base pose, its own time breakdown beside, and a located frame (no start: the global
+  initialisation finds the hand, as for a capture); each beside its peer on one thread
+  (``jaxhand.parallel.threads(1)``), the two alternated run by run;
 * a tracked frame's work on a motion (``jaxhand.sim.sequence_poses``): its voxel stage
   (the tracker's own preparation: carve, field, coverage with the warm margin) and its
   warm-started fit from the previous frame's pose (``jaxhand.fit.track.lm_settings``), and
@@ -22,8 +24,8 @@ from the cache, is reported apart in the last column):
 * the first-run and second-run wall time of the README command are
   ``benchmarks/startup.py``'s, tracking frames/s ``benchmarks/track.py``'s.
 
-A peer is run in the same process for the two stages whose targets are ratios of the
-machine's speed: the dense carve (``jaxhand.carve.dense``'s reference) beside the octree.
+Peers are run in the same process: the dense carve (``jaxhand.carve.dense``'s reference)
+beside the octree, and the frames on one thread beside the default thread count.
 Times on a shared machine are noisy: compare figures of one run only.
 """
 
@@ -46,6 +48,7 @@ from jaxhand.fit.lm import curl_start, fit_lm, solve_jit, solve_length
 from jaxhand.fit.objective import residual_args, residuals_and_jacobian
 from jaxhand.fit.pose import free_dofs
 from jaxhand.fit.track import TrackSettings, prepare_frame, lm_settings
+from jaxhand.parallel import threads, workers
 from jaxhand.poses import sequence_poses
 from jaxhand.sim import base_pose, default_scene, render_silhouettes
 
@@ -58,6 +61,9 @@ TARGETS = {
     "residuals + Jacobian": (None, "1.4"),
     "LM step": (0.6, "2.2"),
     "cold frame (fit_frame)": (50.0, "264"),
+    "cold frame, 1 thread (peer)": (None, "264"),
+    "located frame (no start)": (None, "-"),
+    "located frame, 1 thread (peer)": (None, "-"),
     "tracked frame: voxel stage": (None, "13"),
     "tracked frame: fit (warm)": (None, "32.4"),
     "tracked frame: both": (1000.0 / 60.0, "45.9"),
@@ -75,6 +81,29 @@ def _timed(fn, repeat):
         jax.block_until_ready(fn())
         ts.append(1e3 * (time.perf_counter() - t0))
     return first, float(np.median(ts))
+
+
+def _alternated(fa, fb, repeat):
+    """:func:`_timed` of two functions, their runs alternated (a slow spell of a shared
+    machine then falls on both)."""
+    firsts, ts = [], ([], [])
+    for f in (fa, fb):
+        t0 = time.perf_counter()
+        jax.block_until_ready(f())
+        firsts.append(1e3 * (time.perf_counter() - t0))
+    for _ in range(repeat):
+        for f, out in zip((fa, fb), ts):
+            t0 = time.perf_counter()
+            jax.block_until_ready(f())
+            out.append(1e3 * (time.perf_counter() - t0))
+    return [(first, float(np.median(t))) for first, t in zip(firsts, ts)]
+
+
+def _one_thread(fn):
+    def run():
+        with threads(1):
+            return fn()
+    return run
 
 
 def main(argv=None) -> int:
@@ -121,12 +150,16 @@ def main(argv=None) -> int:
 
     last = {}
 
-    def frame():
-        res, _ = fit_frame(masks, cams, base_pose(), fs, model=model)
-        last["res"] = res
+    def frame(start=base_pose, key="res"):
+        res, _ = fit_frame(masks, cams, start(), fs, model=model)
+        last[key] = res
         return res.pose
 
-    rows["cold frame (fit_frame)"] = _timed(frame, a.frames)
+    rows["cold frame (fit_frame)"], rows["cold frame, 1 thread (peer)"] = _alternated(frame, _one_thread(frame),
+                                                                                     a.frames)
+    located = lambda: frame(lambda: None, "located")  # noqa: E731
+    rows["located frame (no start)"], rows["located frame, 1 thread (peer)"] = _alternated(
+        located, _one_thread(located), a.frames)
 
     # A tracked frame: the frames of a motion, each prepared as the tracker does, each fitted
     # from the previous frame's pose (cycling through the motion).
@@ -159,6 +192,12 @@ def main(argv=None) -> int:
     br = ", ".join(f"{k} {v:.1f}" for k, v in res.time_ms.items() if k != "total")
     print(f"  the cold frame's own breakdown (ms, last run): {br}; {int(res.iterations)} LM iterations, "
           f"quality {res.quality.flag}")
+    loc = last["located"]
+    br = ", ".join(f"{k} {v:.1f}" for k, v in loc.time_ms.items() if k != "total")
+    print(f"  the located frame's breakdown (ms, last run): {br}; quality {loc.quality.flag}")
+    print(f"  threads: {workers()} (JAXHAND_THREADS); one thread against them in this run: cold frame "
+          f"{rows['cold frame, 1 thread (peer)'][1] / rows['cold frame (fit_frame)'][1]:.2f}x, located frame "
+          f"{rows['located frame, 1 thread (peer)'][1] / rows['located frame (no start)'][1]:.2f}x as long")
     ratio = rows["dense carve L7 (peer)"][1] / rows["carve L7"][1]
     print(f"  octree carve vs the dense reference in this run: {ratio:.1f}x faster")
     if a.json:
