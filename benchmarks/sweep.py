@@ -7,13 +7,15 @@ at level 7, 4 views, method lm, in chunks of 1, 8 and 64 frames, compile time ap
 
 Two measurements, both on warm (already compiled) programs:
 
-1. **stages**: ms per frame of each stage, looped (one jitted call per frame) and batched
+1. **stages**: ms per frame of each stage, looped (one jitted call per frame; the fits in
+   groups side by side on the CPU's threads, ``jaxhand.parallel``, beside the same loop on
+   one thread) and batched
    (``carve_batch`` + batched field; ``jaxhand.fit.fit_batch``'s ``vmap`` of the fit over
    the chunk, sharded over the local devices), per chunk size; compile time of each
    program measured apart;
 2. **sweep**: ``jaxhand.sweep.run_sweep`` rows per second (everything: simulation,
    errors, traces, the row log) on the same kind of grid, chunk 1 looped and chunks of
-   8 / 64 fully batched.
+   8 / 64 looped (their frames side by side) and fully batched.
 
 The ``auto`` policy of the sweeps (``jaxhand.sweep.choose_execution``) is set from these
 numbers: the script prints whether batching pays on this backend.
@@ -37,6 +39,7 @@ from jaxhand import sweep as sw
 from jaxhand.camera import rig
 from jaxhand.fit import FINGER_DOFS, LMSettings, make_coverage, needs_coverage
 from jaxhand.hand import default_hand
+from jaxhand.parallel import threads, workers
 from jaxhand.sim import random_poses, render_silhouettes
 
 
@@ -89,7 +92,7 @@ def stages(model, cams, level, lm, frames, batches, rounds):
         fit(cb.fields, c, "vmap", B, n_dev)
         comp[f"fit (vmap {B})"] = (timer.total_ms - before) / 1e3
 
-    t = {"loop": ([], [])} | {B: ([], []) for B in batched}
+    t = {"loop": ([], []), "loop1": ([], [])} | {B: ([], []) for B in batched}
     everything = list(range(frames))
     for _ in range(rounds):
         t0 = time.perf_counter()
@@ -98,6 +101,11 @@ def stages(model, cams, level, lm, frames, batches, rounds):
         t0 = time.perf_counter()
         fit(fields, everything, "loop")
         t["loop"][1].append(_ms(t0) / frames)
+        t["loop1"][0].append(t["loop"][0][-1])  # the carve loop is the same
+        t0 = time.perf_counter()
+        with threads(1):  # the peer: the frames and their hypotheses one after the other
+            fit(fields, everything, "loop")
+        t["loop1"][1].append(_ms(t0) / frames)
         for B in batched:
             n = sum(len(c) for c in chunks[B])
             tc = tf = 0.0
@@ -116,7 +124,7 @@ def stages(model, cams, level, lm, frames, batches, rounds):
         c, f = med(tc), med(tf)
         fps = 1e3 / (sim_ms + cov_ms + c + f)
         out[str(mode)] = {"carve_field_ms": c, "fit_ms": f, "fps": fps}
-        label = "loop      " if mode == "loop" else f"batch {mode:4d}"
+        label = {"loop": f"loop ({workers()} thr)", "loop1": "loop (1 thr)"}.get(mode) or f"batch {mode:4d}   "
         print(f"  {label}: carve+field {c:7.2f} ms/frame   fit {f:8.2f} ms/frame   -> {fps:6.2f} fitted frames/s",
               flush=True)
     print(f"  (simulation {sim_ms:.1f} ms/frame, coverage data {cov_ms:.1f} ms/frame, in every mode)")
@@ -173,7 +181,7 @@ def main(argv=None):
         res["sweep"] = {}
         with tempfile.TemporaryDirectory() as tmp:
             for B in batches:
-                modes = [("loop", "loop")] if B == 1 else [("batch", "vmap")]
+                modes = [("loop", "loop")] if B == 1 else [("loop", "loop"), ("batch", "vmap")]
                 for carve, fit in modes:
                     rate, ok = sweep_rate(a.level, lm, frames, B, carve, fit, tmp)
                     res["sweep"][f"batch{B}_{carve}_{fit}"] = rate
@@ -183,7 +191,8 @@ def main(argv=None):
     best = max([("loop", st["loop"]["fps"])] + [(f"batch {b}", st[str(b)]["fps"]) for b in batches if b > 1],
                key=lambda x: x[1])
     print(f"fastest: {best[0]} at {best[1]:.2f} fitted frames/s "
-          f"(target: >= 30 on a CPU, >= 2000 on an H100/H200)")
+          f"(target: >= 20 on this CPU, >= 2000 on a GPU); the loop on {workers()} threads against one: "
+          f"{st['loop']['fps'] / st['loop1']['fps']:.2f}x")
     if a.json:
         Path(a.json).parent.mkdir(parents=True, exist_ok=True)
         Path(a.json).write_text(json.dumps(res, indent=2, default=str))

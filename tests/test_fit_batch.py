@@ -18,6 +18,7 @@ from jaxhand.field import build_field
 from jaxhand.fit import (BatchFitResult, FitSettings, LMSettings, PaperSettings, fit_batch, fit_lm, fit_paper,
                          make_coverage)
 from jaxhand.fit import batch as fb
+from jaxhand.parallel import threads
 from jaxhand.tracing import trace_count
 from jaxhand.sim import base_pose, named_pose, render_silhouettes
 
@@ -140,3 +141,19 @@ def test_bad_input_is_refused(hand, cams4, frames):
         fit_batch(hand, fields, starts, None, PaperSettings(), mode="pmap")
     with pytest.raises(FitError, match="settings must be"):
         fit_batch(hand, fields, starts, None, "paper")
+
+
+def test_loop_frames_side_by_side_are_the_frames_one_by_one(hand, frames):
+    """The loop's frames run side by side on two threads (``jaxhand.parallel``), each
+    fit's hypotheses too: every output is bit for bit what the frames fitted one by one
+    on one thread give."""
+    _, fields, covs, starts = frames
+    s = FitSettings(method="lm", level=LEVEL)
+    with threads(1):
+        ref = _per_frame(hand, frames, s)
+    with threads(2):
+        out = fit_batch(hand, fields, starts, covs, s, mode="loop")
+    for b, r in zip(out.results(), ref):
+        for name in ("pose", "trace_pose", "trace_cost", "trace_inside"):
+            assert np.array_equal(np.asarray(getattr(b, name)), np.asarray(getattr(r, name))), name
+    assert not np.allclose(np.asarray(out.pose[0]), np.asarray(out.pose[1]))

@@ -155,7 +155,8 @@ class _Stop(KeyboardInterrupt):
 
 
 def test_interrupt_and_resume_gives_the_same_file(small, tmp_path):
-    cfg, _, ref = small
+    _, _, ref = small
+    cfg = _cfg(run={"progress": False, "batch": 1})  # rows logged one frame at a time
     out = tmp_path / "resume"
 
     def stop_after(k):
@@ -361,3 +362,18 @@ def test_two_processes_write_parts_and_merge(background, dist_reference):
     (out / "results.parquet").unlink()
     assert sw.main(["--merge", str(out)]) == 0
     assert pq.read_table(out / "results.parquet").num_rows == 4
+
+
+def test_auto_execution_loops_in_chunks_of_four_frames_a_thread():
+    """On a CPU ``auto`` loops in chunks whose frames are fitted side by side
+    (``jaxhand.parallel``), four a thread; on an accelerator it batches 64."""
+    from jaxhand.parallel import threads
+    from jaxhand.sweep.stages import loop_group
+
+    for n in (1, 2, 3):
+        with threads(n):
+            assert loop_group() == 4 * n
+            assert sw.choose_execution(sw.RunOptions(), backend="cpu") == (4 * n, "loop", "loop", 1)
+    gpu = sw.choose_execution(sw.RunOptions(), backend="gpu")
+    assert gpu.batch == 64 and gpu.carve == "batch" and gpu.fit == "vmap"
+    assert sw.choose_execution(sw.RunOptions(batch=3), backend="cpu").batch == 3

@@ -129,7 +129,8 @@ class MethodSpec:
 class RunOptions:
     """How a sweep runs (not part of its identity: a sweep may resume with other options).
 
-    ``batch``: frames per chunk (``0`` = auto: 1 on a CPU, 64 on an accelerator);
+    ``batch``: frames per chunk (``0`` = auto: on a CPU four per thread of
+    :mod:`jaxhand.parallel`, fitted side by side, 8 on 2 cores; 64 on an accelerator);
     ``carve``: ``"loop"``, ``"batch"`` (``carve_batch``) or ``"auto"``; ``fit``: ``"loop"``,
     ``"vmap"`` or ``"auto"``; ``devices``: local devices the vmapped fit is sharded over
     (0 = all); ``progress``: a tqdm bar on stderr."""

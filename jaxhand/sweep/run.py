@@ -29,7 +29,7 @@ from ..fit import make_coverage, needs_coverage
 from .config import RunOptions, SweepConfig
 from .grid import RowKey, WorkUnit, enumerate_rows, row_id, work_units
 from .rows import make_row
-from .stages import PROCESS_TIMER, SweepContext, carve_frames, fit_frames, hand_centres
+from .stages import PROCESS_TIMER, SweepContext, carve_frames, fit_frames, hand_centres, loop_group
 from .store import RowLog, all_done, folder_config, mark_done, prepare_folder, read_rows, write_table_atomic
 from .summary import format_summary, summary_csv, summary_table
 
@@ -50,13 +50,15 @@ def choose_execution(run: RunOptions, backend: str | None = None) -> Execution:
     """Resolve ``auto`` in :class:`RunOptions`.
 
     On the CPU (measured by ``benchmarks/sweep.py`` on 2 cores, docs/sweeps.md) a per-frame
-    loop beat both ``carve_batch`` and the vmapped fit, so ``auto`` loops with chunks of 1;
-    on an accelerator it batches 64 frames and shards the fit over every local device."""
+    loop beat both ``carve_batch`` and the vmapped fit, so ``auto`` loops, in chunks of
+    :func:`jaxhand.sweep.stages.loop_group` frames whose fits run side by side on the CPU's
+    threads; on an accelerator it batches 64 frames and shards the fit over every local
+    device."""
     accel = (backend or jax.default_backend()) != "cpu"
     n_local = len(jax.local_devices())
     fit = run.fit if run.fit != "auto" else ("vmap" if accel else "loop")
     carve = run.carve if run.carve != "auto" else ("batch" if accel else "loop")
-    batch = run.batch or (64 if accel or fit == "vmap" else 1)
+    batch = run.batch or (64 if accel or fit == "vmap" else loop_group())
     n_dev = 1 if fit == "loop" else min(run.devices or n_local, n_local)
     return Execution(batch, carve, fit, n_dev)
 

@@ -23,12 +23,13 @@ from ..errors import JaxhandError
 from ..field import build_field
 from ..fit import FINGER_DOFS, fit_batch, hand_centre, needs_coverage
 from ..hand import default_hand
+from ..parallel import workers
 from ..sim import Degradation, degrade, named_pose, random_poses, render_silhouettes
 from .config import MethodSpec, SweepConfig, view_cameras
 from .grid import pose_names
 
 __all__ = ["SweepContext", "CompileTimer", "PROCESS_TIMER", "FrameFields", "CarvedFrames", "FrameFit",
-           "hand_centres", "carve_frames", "fit_frames"]
+           "hand_centres", "carve_frames", "loop_group", "fit_frames"]
 
 _FINGERS = np.asarray(FINGER_DOFS)
 
@@ -250,20 +251,32 @@ class FrameFit(NamedTuple):
     t_compile_ms: float
 
 
+def loop_group() -> int:
+    """Frames per ``fit_batch`` call of a looped fit (:func:`fit_frames`), and the CPU's
+    default chunk (:func:`jaxhand.sweep.choose_execution`): four per thread
+    (:func:`jaxhand.parallel.workers`), so that the threads rarely wait for a group's last
+    frame."""
+    return 4 * workers()
+
+
 def fit_frames(method: MethodSpec, model, fields: FrameFields, idx: Sequence[int], starts, coverages, *,
                mode: str, batch: int, n_devices: int, timer: CompileTimer, key) -> list[FrameFit]:
     """Fit frames ``idx`` of ``fields`` from ``starts`` (per frame (31,)) by
     :func:`jaxhand.fit.fit_batch` with ``method``'s settings; ``coverages``: per frame the
     coverage data where the method needs it (:func:`jaxhand.fit.needs_coverage`), else
-    ignored. ``mode``: ``"loop"`` (one call per frame, timed per frame) or ``"vmap"`` (one
-    call for the chunk, padded to ``batch`` frames: one program per chunk size, sharded
-    over ``n_devices``). ``key`` names the program for ``timer`` (method, settings, level
+    ignored. ``mode``: ``"loop"`` (one ``fit_batch`` loop call per :func:`loop_group`
+    frames, side by side on the CPU's threads, each frame timed as its group's share) or
+    ``"vmap"`` (one call for the chunk, padded to ``batch`` frames: one program per chunk
+    size, sharded over ``n_devices``). ``key`` names the program for ``timer`` (method, settings, level
     and camera count)."""
     n = len(idx)
     need_cov = needs_coverage(method.method, method.settings)
     if mode == "loop" or n == 0:
-        calls = [([fields.one(i)], np.asarray(p0)[None], [cov] if need_cov else None, 1)
-                 for i, p0, cov in zip(idx, starts, coverages)]
+        # Groups of loop_group() frames, each one fit_batch call whose frames run side by
+        # side on the CPU's threads (jaxhand.parallel); each frame's time is its group's share.
+        G = loop_group()
+        calls = [([fields.one(i) for i in idx[g:g + G]], np.stack([np.asarray(p) for p in starts[g:g + G]]),
+                  list(coverages[g:g + G]) if need_cov else None, len(idx[g:g + G])) for g in range(0, n, G)]
         wkey = ("fit", key)
     else:
         calls = [(fields.stacked(idx), np.stack(starts), list(coverages) if need_cov else None, n)]
