@@ -30,6 +30,7 @@ import numpy as np
 
 from ..camera import WORKSPACE_CENTER, WORKSPACE_SIZE_MM, Camera, project_numpy
 from ..errors import CarveError
+from ..parallel import thread_map
 from ..render import rasterize
 from .api import carve
 from .checks import workspace_bounds
@@ -103,8 +104,8 @@ def view_consistency(masks, cameras: Sequence[Camera], *, level: int = 6, center
                              f"(origin {np.round(origin, 3).tolist()}, size {edge:g} mm); got level {full.level}, "
                              f"origin {np.round(np.asarray(full.origin), 3).tolist()}, size {full.size:g} mm")
         full = full.n_occupied_at(level)
-    reports = []
-    for v in range(n):
+
+    def left_out(v):
         keep = [u for u in range(n) if u != v]
         vm = carve(masks[keep], [cameras[u] for u in keep], level=level, center=center, size=size,
                    allow_empty=True)
@@ -113,7 +114,10 @@ def view_consistency(masks, cameras: Sequence[Camera], *, level: int = 6, center
         nm = max(int(np.count_nonzero(m)), 1)
         explained = float(np.count_nonzero(m & hull)) / nm
         others = max(vm.n_occupied, 1)
-        reports.append(ViewReport(cameras[v].name, explained, float(max(0.0, 1.0 - full / others))))
+        return ViewReport(cameras[v].name, explained, float(max(0.0, 1.0 - full / others)))
+
+    # The views side by side on the CPU's threads (each report is what it is alone).
+    reports = thread_map(left_out, range(n), key=("view_consistency", level, masks.shape, float(size)))
     bad = [r for r in reports if r.explained < min_explained or r.carved > max_carved]
     bad.sort(key=lambda r: (r.explained, -r.carved))
     return Consistency(tuple(reports), tuple(r.camera for r in bad[: max(0, n - 3) or 1]))
