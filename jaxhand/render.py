@@ -55,37 +55,47 @@ def rasterize(uv: np.ndarray, faces: np.ndarray, width: int, height: int, *, cul
     OpenCV camera, whose image y points down) are drawn; the union of the front faces of a
     closed surface is its silhouette.
     """
-    tri = uv[faces]  # (F, 3, 2)
+    # Per triangle and corner, the coordinates as 1-D arrays (gathers from (F, 3, 2) per
+    # span were most of the time); every value below is computed as before, op for op.
+    f = np.asarray(faces)
+    u, v = np.ascontiguousarray(uv[:, 0]), np.ascontiguousarray(uv[:, 1])
+    X = [u[f[:, k]] for k in range(3)]
+    Y = [v[f[:, k]] for k in range(3)]
     if cull:
-        e1 = tri[:, 1] - tri[:, 0]
-        e2 = tri[:, 2] - tri[:, 0]
-        cross = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
-        tri = tri[cross < 0]  # y down flips the sign: front faces have cross < 0
+        cross = (X[1] - X[0]) * (Y[2] - Y[0]) - (Y[1] - Y[0]) * (X[2] - X[0])
+        front = cross < 0  # y down flips the sign: front faces have cross < 0
+        X, Y = [x[front] for x in X], [y[front] for y in Y]
     mask = np.zeros((height, width), np.uint8)
-    if len(tri) == 0:
+    if len(X[0]) == 0:
         return mask
-    ys = tri[..., 1]
-    r0 = np.maximum(np.ceil(ys.min(1)), 0).astype(np.int64)
-    r1 = np.minimum(np.floor(ys.max(1)), height - 1).astype(np.int64)
+    ymin = np.minimum(np.minimum(Y[0], Y[1]), Y[2])
+    ymax = np.maximum(np.maximum(Y[0], Y[1]), Y[2])
+    r0 = np.maximum(np.ceil(ymin), 0).astype(np.int64)
+    r1 = np.minimum(np.floor(ymax), height - 1).astype(np.int64)
     nrow = np.maximum(r1 - r0 + 1, 0)
     keep = nrow > 0
-    tri, r0, nrow = tri[keep], r0[keep], nrow[keep]
-    if len(tri) == 0:
+    if not keep.any():
         return mask
-    tid = np.repeat(np.arange(len(tri)), nrow)
+    X, Y, r0, nrow = [x[keep] for x in X], [y[keep] for y in Y], r0[keep], nrow[keep]
+    tid = np.repeat(np.arange(len(r0)), nrow)
     row = r0[tid] + (np.arange(tid.size) - np.repeat(np.cumsum(nrow) - nrow, nrow))
     y = row.astype(np.float64)
     xl = np.full(tid.size, np.inf)
     xr = np.full(tid.size, -np.inf)
     for a, b in ((0, 1), (1, 2), (2, 0)):
-        pa, pb = tri[tid, a], tri[tid, b]
-        ya, yb = pa[:, 1], pb[:, 1]
-        lo, hi = np.minimum(ya, yb), np.maximum(ya, yb)
+        ya_t, yb_t = Y[a], Y[b]
+        lo_t, hi_t = np.minimum(ya_t, yb_t), np.maximum(ya_t, yb_t)
+        den_t = np.where(hi_t > lo_t, yb_t - ya_t, 1.0)
+        ya, lo, hi = ya_t[tid], lo_t[tid], hi_t[tid]
         hit = (y >= lo) & (y <= hi) & (hi > lo)
-        t = np.where(hit, (y - ya) / np.where(hi > lo, yb - ya, 1.0), 0.0)
-        x = pa[:, 0] + t * (pb[:, 0] - pa[:, 0])
+        t = np.where(hit, (y - ya) / den_t[tid], 0.0)
+        xa = X[a][tid]
+        x = xa + t * (X[b] - X[a])[tid]
         xl = np.where(hit, np.minimum(xl, x), xl)
         xr = np.where(hit, np.maximum(xr, x), xr)
+    # A row that no edge crosses (a flat triangle lying on it) has no span.
+    spans = xl <= xr
+    row, xl, xr = row[spans], xl[spans], xr[spans]
     c0 = np.maximum(np.ceil(xl), 0).astype(np.int64)
     c1 = np.minimum(np.floor(xr), width - 1).astype(np.int64)
     ok = c1 >= c0

@@ -47,6 +47,34 @@ def test_rasterize_pixel_centre_rule():
     assert np.array_equal(np.nonzero(m.any(1))[0], [2, 3, 4])
 
 
+def test_rasterize_matches_a_point_in_triangle_reference():
+    """Random triangles (some with pixel centres exactly on their edges, some partly off
+    the image) against a brute-force test of every pixel centre: barycentric signs, with
+    rows closed and each row's span closed at both ends. A flat triangle lying on a row
+    draws nothing (it crashed the rasteriser before)."""
+    rng = np.random.default_rng(5)
+    W, H = 23, 17
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float64)
+    for k in range(60):
+        tri = rng.uniform(-4, 26, (3, 2))
+        if k % 2:
+            tri = np.round(tri * 2) / 2  # centres on edges and corners
+        (x0, y0), (x1, y1), (x2, y2) = tri
+        area = (x1 - x0) * (y2 - y0) - (y1 - y0) * (x2 - x0)
+        if abs(area) < 1e-6:
+            continue
+        d = lambda ax, ay, bx, by: (bx - ax) * (yy - ay) - (by - ay) * (xx - ax)  # noqa: E731
+        s = np.sign(area)
+        e = [s * d(x0, y0, x1, y1), s * d(x1, y1, x2, y2), s * d(x2, y2, x0, y0)]
+        ref = (e[0] >= -1e-9) & (e[1] >= -1e-9) & (e[2] >= -1e-9)
+        got = rasterize(tri, np.array([[0, 1, 2]]), W, H, cull=False) > 0
+        # A centre on an edge may fall either way by float rounding: compare off the edges.
+        near = np.min(np.abs(np.stack(e)), 0) / np.hypot(*(tri[[1, 2, 0]] - tri).T).max() < 1e-6
+        assert np.array_equal(got[~near], ref[~near]), k
+    flat = np.array([[1.0, 3.0], [6.0, 3.0], [9.0, 3.0]])
+    assert not rasterize(flat, np.array([[0, 1, 2]]), W, H, cull=False).any()
+
+
 def test_random_poses_within_limits(hand):
     P = random_poses(20, seed=3, spread=0.8)
     lo, hi = np.asarray(hand.lower), np.asarray(hand.upper)
