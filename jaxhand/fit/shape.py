@@ -56,6 +56,7 @@ from ..camera import Camera, project
 from ..errors import FitError
 from ..hand import FINGERS, N_DOF, HandModel, default_hand, skin
 from ..hand.profile import LENGTH_BONES, N_LENGTH, THUMB_AXES, HandProfile, ShapeParams, hand_dims, reshape
+from ..parallel import thread_map
 from .api import fit_frame, hands_for
 from .init import locate
 from .coverage import contour_samples, mm_per_px, outside_distance_image, stack_cameras
@@ -395,8 +396,10 @@ def unknown_base_starts(masks_list: Sequence, cameras: Sequence[Camera], fit_set
     their located starts (:func:`jaxhand.fit.init.locate`, once a frame: the fit starts
     from the same candidates). The side of a set is its last frame's."""
     hands = hands_for(fit_settings, model)
-    located = [locate(m, cameras, fit_settings, hands) for m in masks_list]
-    fits = [fit_frame(m, cameras, None, fit_settings, model=model, located=c)[0] for m, c in zip(masks_list, located)]
+    # The frames side by side on the CPU's threads (jaxhand.parallel: the same results).
+    located = thread_map(lambda m: locate(m, cameras, fit_settings, hands), masks_list)
+    fits = thread_map(lambda mc: fit_frame(mc[0], cameras, None, fit_settings, model=model, located=mc[1])[0],
+                      list(zip(masks_list, located)))
     found = [c[0] for c in located]
     return [(fits[-1].side, np.stack([np.asarray(r.pose) for r in fits])),
             (found[-1].model.side, np.stack([np.asarray(c.pose) for c in found]))]
@@ -411,20 +414,28 @@ def calibrate_from_starts(masks_list: Sequence, cameras: Sequence[Camera], candi
     start does so differs from hand to hand (docs/foreign_hands.md). ``kw``: passed to
     :func:`calibrate_shape` (not ``side``). A start set whose calibration fails is passed
     over; when every one fails, the last error is raised."""
-    best, best_score, error, seen = None, -1.0, None, []
+    seen = []
     for side, P in candidates:
         P = np.asarray(P, np.float64)
-        if any(side == s0 and P.shape == p0.shape and np.allclose(P, p0) for s0, p0 in seen):
-            continue
-        seen.append((side, P))
+        if not any(side == s0 and P.shape == p0.shape and np.allclose(P, p0) for s0, p0 in seen):
+            seen.append((side, P))
+
+    def calibrated(item):
+        side, P = item
         try:
             res = calibrate_shape(masks_list, cameras, P, side=side, **kw)
         except FitError as e:
-            error = e
-            continue
+            return None, e, -1.0
         score = float(np.mean([assess(res.model, p, m, cameras, depth=False).iou_mean
                                for p, m in zip(res.poses, masks_list)]))
-        if score > best_score:
+        return res, None, score
+
+    # The start sets side by side on the CPU's threads; the best chosen in their order.
+    best, best_score, error = None, -1.0, None
+    for res, e, score in thread_map(calibrated, seen):
+        if res is None:
+            error = e
+        elif score > best_score:
             best, best_score = res, score
     if best is None:
         raise error if error is not None else FitError("calibrate_from_starts: no start set given")
@@ -439,10 +450,12 @@ def _refit_poses(masks_list, cameras, poses, params: ShapeParams, template, fit_
     if hasattr(fs, "side"):
         fs = dataclasses.replace(fs, side=template.side)
     model = reshape(template, params)
-    out = []
-    for m, p in zip(masks_list, poses):
-        res, _ = fit_frame(m, cameras, p, fs, model=model)
-        out.append(res.pose if res.ok else p)
+
+    def refit(mp):
+        res, _ = fit_frame(mp[0], cameras, mp[1], fs, model=model)
+        return res.pose if res.ok else mp[1]
+
+    out = thread_map(refit, list(zip(masks_list, poses)))  # the frames side by side
     return jnp.stack(out)
 
 
