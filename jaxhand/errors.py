@@ -41,6 +41,15 @@ class CarveError(JaxhandError, RuntimeError):
     """Carving failed: octree over capacity, hand outside the workspace, ..."""
 
 
+class OctreeOverflowError(CarveError):
+    """An octree level holds more GRAY octants than its capacity. ``suggested``: a
+    ``capacity=`` for :func:`jaxhand.carve.carve` with twice the room that level needed."""
+
+    def __init__(self, message: str = "", *, suggested: int, hint: str | None = None, cli_hint: str | None = None):
+        super().__init__(message, hint=hint, cli_hint=cli_hint)
+        self.suggested = int(suggested)
+
+
 class FitError(JaxhandError, RuntimeError):
     """A fit could not be run or diverged."""
 

@@ -13,7 +13,7 @@ from jaxhand import files
 from jaxhand.camera import WORKSPACE_CENTER, cameras_to_dicts, rig
 from jaxhand.capture import parse_cameras_doc, read_capture, write_capture
 from jaxhand.carve import carve, view_consistency
-from jaxhand.errors import CaptureError, CarveError, JaxhandError, JaxhandWarning, SilhouetteError
+from jaxhand.errors import CaptureError, CarveError, JaxhandError, JaxhandWarning, OctreeOverflowError, SilhouetteError
 from jaxhand.fit import FitSettings, fit_frame
 from jaxhand.fit import __main__ as cli
 from jaxhand.hand import default_hand
@@ -135,6 +135,26 @@ def test_a_shifted_view_is_named_before_the_fit(cams, pinch):
         assert view_consistency(m, cams, full=vm7) == view_consistency(m, cams)
     with pytest.raises(CarveError, match="same workspace"):
         view_consistency(pinch, cams, full=carve(pinch, cams, level=7, center=np.add(WORKSPACE_CENTER, (5.0, 0, 0))))
+
+
+def test_three_views_whose_pairs_overflow_the_octree_are_checked(cams):
+    """Front, side and oblique without the top view: the hull of front and oblique holds
+    more GRAY octants than the default capacity (it raised an overflow out of the view
+    check, before the fit). The check retries those carves with the room the overflow
+    suggests: the views agree, and the fit runs."""
+    hand = default_hand()
+    three = [c for c in cams if c.name != "top"]
+    p = named_pose("flat")
+    masks = render_silhouettes(hand, p, three)
+    with pytest.raises(OctreeOverflowError) as e:
+        carve(masks[[0, 2]], [three[0], three[2]], level=6, allow_empty=True)
+    assert e.value.suggested > 0 and isinstance(e.value, CarveError)
+    c = view_consistency(masks, three)
+    assert c.disagreeing == () and all(v.explained > 0.9 for v in c.views), c
+    start = p.copy()
+    start[6:] = 0.0
+    res, _ = fit_frame(masks, three, start, FitSettings(), model=hand)
+    assert res.ok and res.consistency == c
 
 
 def test_the_view_check_falls_back_when_the_fits_carve_fails(cams, pinch, monkeypatch):

@@ -17,7 +17,7 @@ import math
 import numpy as np
 
 from ..camera import WORKSPACE_CENTER, WORKSPACE_SIZE_MM, Camera
-from ..errors import CarveError, SilhouetteError
+from ..errors import CarveError, OctreeOverflowError, SilhouetteError
 from .capacity import suggest_capacity
 from .voxels import GRAY, MAX_LEVEL, count_colours
 
@@ -101,13 +101,14 @@ def check_result(vm, ngray, level, capacity, origin, size, allow_empty, where=""
     for lv in range(1, level):
         need = int(ngray[lv])
         if need > capacity[lv]:
-            raise CarveError(f"{where}octree overflow at level {lv} ({size / 2 ** lv:g} mm octants): {need} GRAY "
-                             f"octants, capacity {capacity[lv]}",
-                             hint=f"pass a larger capacity= (e.g. capacity={suggest_capacity(need, lv, level)}) or "
-                                  "check the masks (a mask that covers the whole image makes everything GRAY)",
-                             cli_hint=f"give --capacity {suggest_capacity(need, lv, level)} (python -m jaxhand.carve) "
-                                      "or a lower --level, or check the masks (a mask that covers the whole image "
-                                      "makes everything GRAY)")
+            raise OctreeOverflowError(
+                f"{where}octree overflow at level {lv} ({size / 2 ** lv:g} mm octants): {need} GRAY octants, "
+                f"capacity {capacity[lv]}", suggested=suggest_capacity(need, lv, level),
+                hint=f"pass a larger capacity= (e.g. capacity={suggest_capacity(need, lv, level)}) or "
+                     "check the masks (a mask that covers the whole image makes everything GRAY)",
+                cli_hint=f"give --capacity {suggest_capacity(need, lv, level)} (python -m jaxhand.carve) "
+                         "or a lower --level, or check the masks (a mask that covers the whole image "
+                         "makes everything GRAY)")
     if allow_empty or (np.asarray(vm.colours[-1]) >= GRAY).any():  # the usual, cheap answer
         return
     counts = count_colours(vm.colours)

@@ -29,7 +29,7 @@ from typing import Sequence
 import numpy as np
 
 from ..camera import WORKSPACE_CENTER, WORKSPACE_SIZE_MM, Camera, project_numpy
-from ..errors import CarveError
+from ..errors import CarveError, OctreeOverflowError
 from ..parallel import thread_map
 from ..render import rasterize
 from .api import carve
@@ -37,6 +37,10 @@ from .checks import workspace_bounds
 from .mesh import box_faces
 
 __all__ = ["ViewReport", "Consistency", "view_consistency"]
+
+#: Leave-one-out carves retried with a larger capacity after an overflow (each retry leaves
+#: twice the room the overflowing level needed).
+_OVERFLOW_RETRIES = 3
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,7 +87,7 @@ def view_consistency(masks, cameras: Sequence[Camera], *, level: int = 6, center
     """Leave-one-out agreement of every view with the others (see the module): ``masks``
     (N, H, W) {0, 255}, N >= 3 cameras; carving at ``level`` (coarse: the test is of
     agreement, not of detail). Views whose ``explained`` falls below ``min_explained`` or
-    whose ``carved`` exceeds ``max_carved`` are named disagreeing, worst first, at most one
+    whose ``carved`` exceeds ``max_carved`` (with 4 views or more) are named disagreeing, worst first, at most one
     fewer than there are views minus two (two views are needed to carve the others).
 
     ``full``: the voxel model of all the views, carved at ``level`` or finer in the same
@@ -107,8 +111,19 @@ def view_consistency(masks, cameras: Sequence[Camera], *, level: int = 6, center
 
     def left_out(v):
         keep = [u for u in range(n) if u != v]
-        vm = carve(masks[keep], [cameras[u] for u in keep], level=level, center=center, size=size,
-                   allow_empty=True)
+        capacity = None
+        for attempt in range(_OVERFLOW_RETRIES + 1):
+            # The hull of fewer views can hold far more GRAY octants than the default
+            # capacity's hand (two views of 3 see a large volume): then with the room the
+            # overflow suggests (a program of its own, compiled once).
+            try:
+                vm = carve(masks[keep], [cameras[u] for u in keep], level=level, center=center, size=size,
+                           allow_empty=True, capacity=capacity)
+                break
+            except OctreeOverflowError as e:
+                if attempt == _OVERFLOW_RETRIES:
+                    raise
+                capacity = e.suggested
         m = masks[v][::step, ::step] > 0
         hull = _hull_image(vm, cameras[v], step)[: m.shape[0], : m.shape[1]]
         nm = max(int(np.count_nonzero(m)), 1)
@@ -118,6 +133,9 @@ def view_consistency(masks, cameras: Sequence[Camera], *, level: int = 6, center
 
     # The views side by side on the CPU's threads (each report is what it is alone).
     reports = thread_map(left_out, range(n), key=("view_consistency", level, masks.shape, float(size)))
-    bad = [r for r in reports if r.explained < min_explained or r.carved > max_carved]
+    # ``carved`` only where the others are three or more: the hull of two views (of a
+    # 3-view rig) can be mostly excess, which a third, agreeing view rightly carves away
+    # (front and oblique without the top view: 0.81). No measured case was named by it alone.
+    bad = [r for r in reports if r.explained < min_explained or (n >= 4 and r.carved > max_carved)]
     bad.sort(key=lambda r: (r.explained, -r.carved))
     return Consistency(tuple(reports), tuple(r.camera for r in bad[: max(0, n - 3) or 1]))
