@@ -155,6 +155,14 @@ def test_three_views_whose_pairs_overflow_the_octree_are_checked(cams):
     start[6:] = 0.0
     res, _ = fit_frame(masks, three, start, FitSettings(), model=hand)
     assert res.ok and res.consistency == c
+    # A fit's own carve of those two views alone (level 7) overflows too: it is given the room.
+    from jaxhand.fit.api import carve_and_field
+    two = [three[0], three[2]]
+    with pytest.raises(OctreeOverflowError):
+        carve(masks[[0, 2]], two, level=7)
+    with pytest.warns(RuntimeWarning, match="does not fit"):  # two views: a hull larger than the crop
+        vm, field, _ = carve_and_field(masks[[0, 2]], two, FitSettings())
+    assert vm.level == 7 and vm.n_occupied > 0 and not bool(field.empty) and bool(field.truncated)
 
 
 def test_the_view_check_falls_back_when_the_fits_carve_fails(cams, pinch, monkeypatch):
@@ -164,14 +172,14 @@ def test_the_view_check_falls_back_when_the_fits_carve_fails(cams, pinch, monkey
     import jaxhand.fit.api as api
     hand = default_hand()
     res0, _ = fit_frame(pinch, cams, base_pose(), FitSettings(), model=hand)
-    real = api.carve
+    real = api.carve_with_room
 
     def failing(masks, cameras, **kw):
         if kw.get("allow_empty"):
             raise CarveError("octree overflow (made up)")
         return real(masks, cameras, **kw)
 
-    monkeypatch.setattr(api, "carve", failing)
+    monkeypatch.setattr(api, "carve_with_room", failing)
     res1, _ = fit_frame(pinch, cams, base_pose(), FitSettings(), model=hand)
     assert res1.consistency == res0.consistency and res1.consistency.disagreeing == ()
     np.testing.assert_array_equal(np.asarray(res1.pose), np.asarray(res0.pose))

@@ -33,15 +33,16 @@ The package, in the order data flows through it:
 * :mod:`~jaxhand.carve.octant` - the octant test (JAX);
 * :mod:`~jaxhand.carve.core` - the jitted octree core and its compiler options;
 * :mod:`~jaxhand.carve.checks` - input and result checks, :func:`workspace_bounds`;
-* :mod:`~jaxhand.carve.api` - :func:`carve`, :func:`carve_batch`, :func:`trace_count`;
+* :mod:`~jaxhand.carve.api` - :func:`carve`, :func:`carve_with_room`, :func:`carve_batch`,
+  :func:`trace_count`;
 * :mod:`~jaxhand.carve.dense` - :func:`carve_dense`, :func:`carve_numpy`;
 * :mod:`~jaxhand.carve.cli` - the command (``python -m jaxhand.carve``).
 
 This file only re-exports; it holds no code.
 """
 
-from ..errors import CarveError, SilhouetteError
-from .api import carve, carve_batch, trace_count
+from ..errors import CarveError, OctreeOverflowError, SilhouetteError
+from .api import carve, carve_batch, carve_with_room, trace_count
 from .capacity import HEAD_LEVELS, default_capacity, resolve_capacity
 from .checks import workspace_bounds
 from .cli import main
@@ -59,6 +60,7 @@ __all__ = [
     "UNUSED",
     "VoxelModel",
     "carve",
+    "carve_with_room",
     "carve_batch",
     "carve_dense",
     "carve_numpy",
@@ -80,5 +82,6 @@ __all__ = [
     "resolve_capacity",
     "main",
     "CarveError",
+    "OctreeOverflowError",
     "SilhouetteError",
 ]

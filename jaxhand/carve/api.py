@@ -1,5 +1,6 @@
-"""The public carving functions: :func:`carve` (one frame) and :func:`carve_batch` (frames
-of the same shapes, one vmapped computation), and :func:`trace_count`.
+"""The public carving functions: :func:`carve` (one frame), :func:`carve_with_room` (the
+same, given more room after an octree overflow), :func:`carve_batch` (frames of the same
+shapes, one vmapped computation), and :func:`trace_count`.
 
 Each checks its inputs with clear errors, makes the summed-area tables on the host, runs
 the cached jitted core and checks the result (an overflow names the level and capacity;
@@ -15,6 +16,7 @@ from typing import NamedTuple, Sequence
 import numpy as np
 
 from .. import tracing
+from ..errors import OctreeOverflowError
 from ..camera import WORKSPACE_CENTER, WORKSPACE_SIZE_MM, Camera
 from .capacity import effective_capacity, resolve_capacity
 from .checks import check_empty, check_inputs, check_result, check_views, workspace_bounds
@@ -89,6 +91,27 @@ def carve(masks, cameras: Sequence[Camera], *, level: int = 7, center=WORKSPACE_
     vm, ngray = _run_core(job, sat, batched=False)
     check_result(vm, ngray, job.level, job.capacity, job.origin, job.size, allow_empty)
     return vm
+
+
+#: :func:`carve_with_room`'s retries after an overflow (each leaves twice the room that the
+#: overflowing level needed: at most about 8x the default capacity's work with three).
+ROOM_RETRIES = 3
+
+
+def carve_with_room(masks, cameras: Sequence[Camera], *, retries: int = ROOM_RETRIES, **kw) -> VoxelModel:
+    """:func:`carve` (``kw``: its keywords), carved again with the capacity an octree
+    overflow suggests (:class:`~jaxhand.errors.OctreeOverflowError`), at most ``retries``
+    times; the last overflow is raised. For callers that have no capacity to offer their
+    user (a fit, the view check): the hull of a few views, or of two nearly parallel ones,
+    can hold several times the GRAY octants of the default capacity's hand. A larger
+    capacity is a program of its own (compiled once)."""
+    for attempt in range(int(retries) + 1):
+        try:
+            return carve(masks, cameras, **kw)
+        except OctreeOverflowError as e:
+            if attempt == retries:
+                raise
+            kw["capacity"] = e.suggested
 
 
 def carve_batch(masks, cameras: Sequence[Camera], *, level: int = 7, center=WORKSPACE_CENTER,

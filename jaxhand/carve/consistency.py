@@ -29,18 +29,14 @@ from typing import Sequence
 import numpy as np
 
 from ..camera import WORKSPACE_CENTER, WORKSPACE_SIZE_MM, Camera, project_numpy
-from ..errors import CarveError, OctreeOverflowError
+from ..errors import CarveError
 from ..parallel import thread_map
 from ..render import rasterize
-from .api import carve
+from .api import carve, carve_with_room
 from .checks import workspace_bounds
 from .mesh import box_faces
 
 __all__ = ["ViewReport", "Consistency", "view_consistency"]
-
-#: Leave-one-out carves retried with a larger capacity after an overflow (each retry leaves
-#: twice the room the overflowing level needed).
-_OVERFLOW_RETRIES = 3
 
 
 @dataclasses.dataclass(frozen=True)
@@ -111,19 +107,10 @@ def view_consistency(masks, cameras: Sequence[Camera], *, level: int = 6, center
 
     def left_out(v):
         keep = [u for u in range(n) if u != v]
-        capacity = None
-        for attempt in range(_OVERFLOW_RETRIES + 1):
-            # The hull of fewer views can hold far more GRAY octants than the default
-            # capacity's hand (two views of 3 see a large volume): then with the room the
-            # overflow suggests (a program of its own, compiled once).
-            try:
-                vm = carve(masks[keep], [cameras[u] for u in keep], level=level, center=center, size=size,
-                           allow_empty=True, capacity=capacity)
-                break
-            except OctreeOverflowError as e:
-                if attempt == _OVERFLOW_RETRIES:
-                    raise
-                capacity = e.suggested
+        # The hull of fewer views can hold far more GRAY octants than the default capacity's
+        # hand (front and oblique of a 3-view rig): carved again with more room.
+        vm = carve_with_room(masks[keep], [cameras[u] for u in keep], level=level, center=center, size=size,
+                             allow_empty=True)
         m = masks[v][::step, ::step] > 0
         hull = _hull_image(vm, cameras[v], step)[: m.shape[0], : m.shape[1]]
         nm = max(int(np.count_nonzero(m)), 1)

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..camera import Camera
-from ..carve import carve
+from ..carve import carve_with_room
 from ..carve.consistency import view_consistency
 from ..errors import CarveError, FitError
 from ..field import build_field
@@ -69,10 +69,13 @@ def carve_and_field(masks, cameras: Sequence[Camera], settings: FitSettings, *, 
 
 
 def _timed_carve(masks, cameras, settings: FitSettings, allow_empty: bool = False):
-    """``(voxel_model, ms)``: ``masks`` carved at the settings' level and workspace."""
+    """``(voxel_model, ms)``: ``masks`` carved at the settings' level and workspace, with
+    more room after an octree overflow (:func:`jaxhand.carve.carve_with_room`: a fit has
+    no capacity to ask its user for; two nearly parallel views of a flat hand overflow
+    the default)."""
     t0 = time.perf_counter()
-    vm = carve(np.asarray(masks), cameras, level=settings.level, center=settings.center, size=settings.size,
-               allow_empty=allow_empty)
+    vm = carve_with_room(np.asarray(masks), cameras, level=settings.level, center=settings.center,
+                         size=settings.size, allow_empty=allow_empty)
     jax.block_until_ready(vm)
     return vm, elapsed_ms(t0)
 
