@@ -32,7 +32,7 @@ from ..camera import WORKSPACE_CENTER, WORKSPACE_SIZE_MM, Camera, project_numpy
 from ..errors import CarveError
 from ..parallel import thread_map
 from ..render import rasterize
-from .api import carve, carve_with_room
+from .api import carve_with_room
 from .checks import workspace_bounds
 from .mesh import box_faces
 
@@ -96,7 +96,7 @@ def view_consistency(masks, cameras: Sequence[Camera], *, level: int = 6, center
     if n < 3:
         return Consistency(tuple(ViewReport(c.name, 1.0, 0.0) for c in cameras))
     if full is None:
-        full = carve(masks, cameras, level=level, center=center, size=size, allow_empty=True).n_occupied
+        full = carve_with_room(masks, cameras, level=level, center=center, size=size, allow_empty=True).n_occupied
     else:
         origin, edge = workspace_bounds(center, size)
         if full.level < level or not np.allclose(np.asarray(full.origin), origin) or not np.isclose(full.size, edge):

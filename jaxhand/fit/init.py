@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..camera import Camera
-from ..carve import carve
+from ..carve import carve_with_room
 from ..cpu_options import top_level_jit
 from ..errors import FitError
 from ..field import build_field
@@ -174,8 +174,8 @@ def locate(masks, cameras: Sequence[Camera], settings: FitSettings, models: Sequ
     :func:`start_hypotheses` by a short solve with the wrist free, score each by its
     silhouettes' mean IoU with ``masks``."""
     ini = settings.init
-    vm = carve(np.asarray(masks), cameras, level=min(settings.level, ini.level), center=settings.center,
-               size=settings.size)
+    vm = carve_with_room(np.asarray(masks), cameras, level=min(settings.level, ini.level), center=settings.center,
+                         size=settings.size)
     field = build_field(vm)
     cover = make_coverage(masks, cameras, settings.center)
     lm = dataclasses.replace(settings.lm, freeze_wrist=False, max_steps=ini.steps, starts=((0.0, 0.0),), refine=())
