@@ -98,14 +98,19 @@ def thread_map(fn, items, *, key=None) -> list:
         begin = 1
         with _lock:
             _warm.add(key)
-    pool = _executor(n - 1)
+    pool = _executor(workers() - 1)  # one pool per count: nested maps share it
     futures = {i: pool.submit(fn, items[i]) for i in range(begin + 1, len(items))}
-    if begin < len(items):
-        out[begin] = fn(items[begin])
-    for i, f in futures.items():  # what no pool thread has started, the caller runs
-        if f.cancel():
-            out[i] = fn(items[i])
-    for i, f in futures.items():
-        if not f.cancelled():
-            out[i] = f.result()
+    try:
+        if begin < len(items):
+            out[begin] = fn(items[begin])
+        for i, f in futures.items():  # what no pool thread has started, the caller runs
+            if f.cancel():
+                out[i] = fn(items[i])
+        for i, f in futures.items():
+            if not f.cancelled():
+                out[i] = f.result()
+    except BaseException:  # an item failed, or an interrupt: what has not started never does
+        for f in futures.values():
+            f.cancel()
+        raise
     return out

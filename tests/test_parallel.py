@@ -77,6 +77,21 @@ def test_an_item_that_raises_raises_in_the_caller():
 
     with threads(2), pytest.raises(ValueError, match="item 3"):
         thread_map(run, range(6))
+    # The caller's own item fails: the items no thread has started are not run.
+    started = []
+
+    def first_fails(x):
+        started.append(x)
+        if x == 0:
+            time.sleep(0.05)
+            raise ValueError("item 0")
+        time.sleep(0.05)
+        return x
+
+    with threads(2), pytest.raises(ValueError, match="item 0"):
+        thread_map(first_fails, range(8))
+    time.sleep(0.6)  # long enough for the other seven to have run one after the other
+    assert len(started) <= 4, started
 
 
 def test_the_thread_count_comes_from_the_environment(monkeypatch):
