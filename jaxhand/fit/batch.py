@@ -66,16 +66,34 @@ def stack_frames(trees):
     return jax.tree.map(lambda *xs: jnp.stack(xs), *trees)
 
 
+def _same_layout(trees):
+    """Raise ``ValueError`` unless the pytrees share their structure (static fields
+    included) and every leaf's shape and dtype: what :func:`stack_frames` needs."""
+    leaves0, td0 = jax.tree.flatten(trees[0])
+    for k, t in enumerate(trees[1:], start=1):
+        leaves, td = jax.tree.flatten(t)
+        if td != td0:
+            raise ValueError(f"item {k} has another structure or static settings than item 0")
+        for a, b in zip(leaves0, leaves):
+            if np.shape(a) != np.shape(b) or jnp.result_type(a) != jnp.result_type(b):
+                raise ValueError(f"item {k} has a leaf of shape {np.shape(b)} where item 0 has {np.shape(a)}")
+
+
 def _take(tree, i):
     return jax.tree.map(lambda x: x[i], tree)
 
 
-def _batched(items, kind: str, ndim: int, leaf):
-    """A sequence of per-frame pytrees or one stacked pytree -> (stacked, n)."""
+def _batched(items, kind: str, ndim: int, leaf, stack: bool = True):
+    """A sequence of per-frame pytrees or one stacked pytree -> (stacked, n). ``stack``
+    false (the loop, which fits a list's frames as they are): a list is checked as the
+    stack would check it, but not copied into one, and ``None`` stands for the stack."""
     if isinstance(items, (list, tuple)):
         if not items:
             raise FitError(f"fit_batch: no {kind}s given")
         try:
+            if not stack:
+                _same_layout(items)
+                return None, len(items)
             st = stack_frames(list(items))
         except (ValueError, TypeError) as e:
             raise FitError(f"fit_batch: the {kind}s must share one shape and static settings "
@@ -133,7 +151,9 @@ def _loop(model, fields, F, P0, coverages, C, method, ms, need_cov) -> BatchFitR
         return r
 
     # The frames side by side on the CPU's threads (each fit is what it is alone).
-    rs = thread_map(one, range(len(P0)), key=("fit_batch", method, ms, jax.tree.structure(F), F.sdf.shape[1:]))
+    first = fields[0] if isinstance(fields, (list, tuple)) else F
+    rs = thread_map(one, range(len(P0)), key=("fit_batch", method, ms, jax.tree.structure(first),
+                                              first.sdf.shape[-3:]))
     st = lambda a: jnp.stack([getattr(r, a) for r in rs])  # noqa: E731
     return BatchFitResult(st("pose"), st("trace_pose"), st("trace_cost"), st("trace_inside"), st("iterations"),
                           jnp.asarray([r.status == "converged" for r in rs]), jnp.asarray([r.ok for r in rs]),
@@ -180,7 +200,7 @@ def fit_batch(model: HandModel, fields, init_poses, coverages=None, settings=Non
     if mode not in BATCH_MODES:
         raise FitError(f"fit_batch: mode must be one of {BATCH_MODES}, got {mode!r}")
     mode = auto_batch_mode() if mode == "auto" else mode
-    F, n = _batched(fields, "field", 3, "sdf")
+    F, n = _batched(fields, "field", 3, "sdf", stack=mode != "loop")
     p = np.asarray(init_poses)
     if p.shape != (n, N_DOF):
         raise FitError(f"fit_batch: init_poses must have shape ({n}, {N_DOF}) (one start per field), got {p.shape}")
@@ -193,7 +213,7 @@ def fit_batch(model: HandModel, fields, init_poses, coverages=None, settings=Non
         if coverages is None:
             raise FitError("fit_batch: lm's coverage term needs `coverages` (make_coverage per frame), "
                            "or set w_cover=0 / objective='paper'")
-        C, nc = _batched(coverages, "coverage", 3, "points")
+        C, nc = _batched(coverages, "coverage", 3, "points", stack=mode != "loop")
         if nc != n:
             raise FitError(f"fit_batch: {nc} coverages for {n} fields")
     if mode == "loop":
