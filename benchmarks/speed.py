@@ -70,33 +70,28 @@ TARGETS = {
 }
 
 
-def _timed(fn, repeat):
-    """(first call ms: the warm-up with its compile, median ms of ``repeat`` calls after it)."""
+def _ms(fn):
+    """Milliseconds of one call of ``fn``, blocked until its result is ready."""
     t0 = time.perf_counter()
     jax.block_until_ready(fn())
-    first = 1e3 * (time.perf_counter() - t0)
-    ts = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn())
-        ts.append(1e3 * (time.perf_counter() - t0))
-    return first, float(np.median(ts))
+    return 1e3 * (time.perf_counter() - t0)
 
 
-def _alternated(fa, fb, repeat):
-    """:func:`_timed` of two functions, their runs alternated (a slow spell of a shared
-    machine then falls on both)."""
-    firsts, ts = [], ([], [])
-    for f in (fa, fb):
-        t0 = time.perf_counter()
-        jax.block_until_ready(f())
-        firsts.append(1e3 * (time.perf_counter() - t0))
+def _alternated(fns, repeat):
+    """Per function of ``fns``: (first call ms: the warm-up with its compile, median ms of
+    ``repeat`` calls after it), their runs alternated (a slow spell of a shared machine
+    then falls on every one)."""
+    firsts = [_ms(f) for f in fns]
+    ts = [[] for _ in fns]
     for _ in range(repeat):
-        for f, out in zip((fa, fb), ts):
-            t0 = time.perf_counter()
-            jax.block_until_ready(f())
-            out.append(1e3 * (time.perf_counter() - t0))
+        for f, out in zip(fns, ts):
+            out.append(_ms(f))
     return [(first, float(np.median(t))) for first, t in zip(firsts, ts)]
+
+
+def _timed(fn, repeat):
+    """:func:`_alternated` of one function."""
+    return _alternated([fn], repeat)[0]
 
 
 def _one_thread(fn):
@@ -155,11 +150,11 @@ def main(argv=None) -> int:
         last[key] = res
         return res.pose
 
-    rows["cold frame (fit_frame)"], rows["cold frame, 1 thread (peer)"] = _alternated(frame, _one_thread(frame),
-                                                                                     a.frames)
+    rows["cold frame (fit_frame)"], rows["cold frame, 1 thread (peer)"] = _alternated(
+        [frame, _one_thread(frame)], a.frames)
     located = lambda: frame(lambda: None, "located")  # noqa: E731
     rows["located frame (no start)"], rows["located frame, 1 thread (peer)"] = _alternated(
-        located, _one_thread(located), a.frames)
+        [located, _one_thread(located)], a.frames)
 
     # A tracked frame: the frames of a motion, each prepared as the tracker does, each fitted
     # from the previous frame's pose (cycling through the motion).
