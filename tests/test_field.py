@@ -78,7 +78,8 @@ def test_squared_transform_matches_scipy_for_every_window():
     """The squared transform (the first pass a 1-D distance by doubling, the others min-plus
     windows) against scipy's exact transform: equal wherever the nearest site is within the
     window on every axis (in particular wherever the distance is at most ``W``), and never
-    below the exact value; windows on both sides of the doubling's powers of two."""
+    below the exact value; windows on both sides of the doubling's powers of two (a window
+    of one cell, the inside's default, is the box transform)."""
     rng = np.random.default_rng(5)
     sites = np.zeros((30, 26, 34), bool)
     for _ in range(8):
