@@ -203,8 +203,12 @@ class _Runner:
     """One signature's program: the exported module run through ``jax.jit``; its outputs
     committed to a device only when an argument was (as the plain ``jax.jit``'s)."""
 
-    def __init__(self, exported, out_td, jit_kwargs):
-        self._call = jax.jit(exported.call, **jit_kwargs)
+    def __init__(self, exported, out_td, jit_kwargs, name="call"):
+        def run(*leaves):
+            return exported.call(*leaves)
+
+        run.__name__ = f"stored_{name}"  # JAX's compile logs and events name it (not ``call``)
+        self._call = jax.jit(run, **jit_kwargs)
         self._out_td = out_td
 
     def __call__(self, leaves):
@@ -290,7 +294,8 @@ def _runner(fun, where: Path, dyn_names, statics: dict, in_td, avals, jit_kwargs
     if path.is_file():
         try:
             head, payload = path.read_bytes().split(b"\n", 1)
-            runner = _Runner(export.deserialize(bytearray(payload)), _decode_out(json.loads(head)["out"]), jit_kwargs)
+            runner = _Runner(export.deserialize(bytearray(payload)), _decode_out(json.loads(head)["out"]), jit_kwargs,
+                             fun.__name__)
             with _lock:
                 _stats["loaded"] += 1
             return runner
@@ -319,4 +324,4 @@ def _runner(fun, where: Path, dyn_names, statics: dict, in_td, avals, jit_kwargs
         pass
     with _lock:
         _stats["exported"] += 1
-    return _Runner(exported, out_tds[-1], jit_kwargs)
+    return _Runner(exported, out_tds[-1], jit_kwargs, fun.__name__)

@@ -18,7 +18,7 @@ from jaxhand.fit import (FitSettings, LMSettings, PaperSettings, attraction_forc
                          pose_errors)
 from jaxhand.fit.common import rotate_wrist
 from jaxhand.hand import DOF_INDEX, skin
-from jaxhand.sim import base_pose, named_pose, random_poses, render_silhouettes
+from jaxhand.sim import base_pose, default_scene, named_pose, random_poses, render_silhouettes
 
 
 @pytest.fixture(scope="module")
@@ -203,6 +203,13 @@ def test_cli_default_scene_writes_results(tmp_path):
     assert set(doc["fingertips_mm"]) == {"thumb", "index", "middle", "ring", "little"}
     assert len(doc["pose"]) == 31
     assert not list(out.glob("*.tmp")) and not list(out.glob(".*"))
+    # The errors against the scene's truth: the fingertips as pose_errors gives them.
+    from jaxhand.truth import pose_from_dict
+    model, _, truth = default_scene()
+    e = pose_errors(pose_from_dict(doc["pose"]), truth, model)
+    assert abs(doc["errors"]["fingertips_mm"] - float(e["tip_mm"])) < 0.01
+    assert abs(doc["errors"]["mean_deg"] - float(e["mean_deg"])) < 0.01
+    assert len(doc["trace"]["mean_error_deg"]) == doc["iterations"] + 1
 
 
 def test_cli_capture_and_errors(tmp_path, capsys):

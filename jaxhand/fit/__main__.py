@@ -452,10 +452,14 @@ def _result_doc(model, res, truth, frame, fs) -> dict:
                   "inside_rate": np.asarray(res.trace_inside)[: it + 1].round(5).tolist()},
     }
     if truth is not None:
-        e = pose_errors(np.asarray(res.trace_pose)[: it + 1], truth, model)
-        ef = pose_errors(pose, truth, model)
+        # Angles only for the trace, and the truth's fingertips from the program that gave
+        # the fit's: no program whose shape follows the iteration count (each new count was
+        # a compile of its own, ~0.3 s, on every run).
+        e = pose_errors(np.asarray(res.trace_pose)[: it + 1], truth)
+        ef = pose_errors(pose, truth)
+        true_tips = np.asarray(_tips_and_joints(model, jnp.asarray(truth, jnp.float32))[0], np.float64)
         doc["errors"] = {"mean_deg": float(ef["mean_deg"]), "max_deg": float(ef["max_deg"]),
-                         "fingertips_mm": float(ef["tip_mm"]),
+                         "fingertips_mm": float(np.linalg.norm(tips - true_tips, axis=-1).mean()),
                          "per_dof_deg": {DOF_NAMES[i]: float(v) for i, v in zip(FINGER_DOFS, ef["per_dof_deg"])}}
         doc["trace"]["mean_error_deg"] = np.asarray(e["mean_deg"]).round(4).tolist()
     return doc
