@@ -58,7 +58,8 @@ _DIGIT_PARTS = slice(1, 1 + len(DIGITS))
 
 def solve(model, field, pose0, prior, cover, settings: LMSettings, max_steps: int, cap=None):
     """LM from ``pose0`` (31,) for at most ``max_steps`` (static: the trace's length) steps,
-    or fewer: ``cap`` (a number, traced: one compiled solve serves every round of a fit),
+    fewer when optimistix's tolerances or a stall (``settings.stall_steps``) end it, or
+    fewer: ``cap`` (a number, traced: one compiled solve serves every round of a fit),
     the prior pulling toward ``prior`` (31,). Returns ``(pose, trace_pose (max_steps + 1,
     31), trace_cost (max_steps + 1,), iterations, done, parts)``; the rows after the last
     step repeat its state. Traceable (no jit of its own; :func:`solve_jit` is the jitted one).
@@ -96,7 +97,11 @@ def solve(model, field, pose0, prior, cover, settings: LMSettings, max_steps: in
         cost2 = 0.5 * jnp.sum(state2.f_info.residual ** 2)
         bad = ~(jnp.all(jnp.isfinite(x2)) & jnp.isfinite(cost2))
         dyn2, _ = eqx.partition(state2, eqx.is_array)
-        return x2, dyn2, cost2, term | bad, k + 1, tx.at[k].set(x2), tc.at[k].set(cost2)
+        tc = tc.at[k].set(cost2)
+        if settings.stall_steps > 0:  # a stall: no progress over the last m steps (LMSettings)
+            m = settings.stall_steps
+            term = term | ((k >= m) & (tc[jnp.maximum(k - m, 0)] - cost2 <= settings.stall_rtol * jnp.abs(cost2)))
+        return x2, dyn2, cost2, term | bad, k + 1, tx.at[k].set(x2), tc
 
     # Step 1 evaluates the start (optimistix accepts its first step at ``y0``), so row k of
     # the trace is the state after k updates (accepted or rejected), row 0 the start. The

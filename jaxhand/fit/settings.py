@@ -81,7 +81,12 @@ class LMSettings:
     start pose (per degree), ``w_couple`` the DIP ≈ ⅔ PIP coupling (per degree),
     ``w_extend`` finger MP/PIP/DIP extension past straight (per degree; within the limits,
     but the silhouettes cannot tell a straight finger from a small MP-back/PIP-forward
-    zig-zag). ``max_steps`` caps LM iterations (static); ``rtol``/``atol`` stop it.
+    zig-zag). ``max_steps`` caps LM iterations (static); ``rtol``/``atol`` stop it, and
+    so does a stall: ``stall_steps`` > 0 ends a solve (``converged``) once its cost fell by
+    at most ``stall_rtol`` (relative) over its last ``stall_steps`` steps (0: off). The
+    coverage term's nearest-candidate switches keep LM taking tiny steps that the step-size
+    tolerances never stop: the polishes reached their plateau after 10-15 of their 30 steps
+    (docs/speed.md, "Solves that stop when they stall").
     ``starts``: the start hypotheses (objective ``full``), each a curl fraction (every
     digit's flexion DOFs moved that fraction of their upper limit) or a pair ``(proximal,
     distal)`` (finger MP and thumb CM/MP by the first, PIP/DIP and thumb IP by the
@@ -124,12 +129,17 @@ class LMSettings:
     out_rows: int = 256
     w_sil: float = 0.5
     sil_rows: int = 256
+    stall_steps: int = 5
+    stall_rtol: float = 1e-3
 
     def __post_init__(self):
         if self.objective not in OBJECTIVES:
             raise FitError(f"LMSettings.objective must be 'paper' or 'full', got {self.objective!r}")
         if self.max_steps < 1:
             raise FitError(f"LMSettings.max_steps must be >= 1, got {self.max_steps}")
+        if not (isinstance(self.stall_steps, int) and self.stall_steps >= 0 and 0.0 <= float(self.stall_rtol) < 1.0):
+            raise FitError(f"LMSettings: stall_steps must be an int >= 0 (0: off) and stall_rtol in [0, 1), got "
+                           f"{self.stall_steps!r}, {self.stall_rtol!r}")
         for key in ("starts", "refine"):
             for c in getattr(self, key):
                 pair = isinstance(c, tuple) and len(c) == 2 and all(isinstance(x, (int, float)) for x in c)
