@@ -13,13 +13,11 @@ the model, holding
   outside (the clamp beyond) and ``max_inside`` mm inside (by default 1.5 cells: the
   depth any reading of the fitters depends on, see :func:`build_field`).
 
-The distance transform is the exact separable squared-EDT (one pass per axis,
-Saito-Toriwaki / Felzenszwalb's decomposition: the first the 1-D distance on each line by
-doubling, the others min-plus windows), each pass limited to a window of
-``max_dist`` mm: within the window it is exact, beyond it the value is clamped. Its cost is
-``crop**3 * (2 W + 1) * 3`` small-integer operations, proportional to the region the hand
-occupies, not to the 512 mm workspace. Everything is jittable: the fitter may build the
-field inside its own ``jax.jit``.
+The distance transform is the exact separable squared-EDT (Saito-Toriwaki / Felzenszwalb:
+the first pass the 1-D distance on each line by doubling, the others min-plus windows),
+each pass limited to a window of ``max_dist`` mm (exact within it, clamped beyond): its
+cost follows the crop the hand occupies, not the 512 mm workspace. Everything is
+jittable: the fitter may build the field inside its own ``jax.jit``.
 
 Sampling (all jittable and differentiable in the points, cheap for a few thousand points):
 :func:`field_distance` (trilinear; 0 inside unless ``signed``), :func:`field_inside` (the
@@ -171,9 +169,8 @@ def _fill(g, axis, n, fill):
 
 
 def _padded(g, axis, W, fill):
-    """``g`` with ``W`` cells of ``fill`` before and after along ``axis``, as a
-    concatenation: XLA fuses it into the producer of ``g`` (the pass that computes ``g``
-    writes the padded array), where a ``pad`` is a copy of its own (1-4 ms at level 8)."""
+    """``g`` with ``W`` cells of ``fill`` before and after along ``axis``, as a concatenation
+    that XLA fuses into the pass computing ``g`` (a ``pad`` is a copy of its own)."""
     blk = _fill(g, axis, W, fill)
     return jnp.concatenate([blk, g, blk], axis=axis)
 
@@ -194,7 +191,7 @@ def _minplus(gp, axis, W):
 def _shifted(g, s, axis, fill):
     """``g`` shifted by ``s`` cells along ``axis`` (``out[x] = g[x + s]``; ``fill`` beyond),
     as a slice and a concatenation, which XLA fuses into the consumer (a ``pad`` and a
-    slice were a copy each: the doubling's passes took ~25 % longer at level 8)."""
+    slice would be a copy each)."""
     n, a = g.shape[axis], abs(s)
     if a >= n:  # shifted out entirely (a window wider than the array)
         return _fill(g, axis, n, fill)
@@ -209,10 +206,8 @@ def _line_distance(sites, axis, W, pred):
     up to ``W`` (beyond: > ``W``). By doubling: after the step of shift ``s`` every distance
     below ``2 s`` is exact (the cell ``s`` nearer to its site has an exact distance by then,
     and its own plus ``s``), so ``ceil(log2(W + 1))`` steps of 3 reads replace one step of
-    ``2 W + 1`` (the first pass's window on the leading axis is the slowest memory access of
-    the transform: 35 -> 66-76 ms of 83 at level 8; no change at level 7). In ``uint8`` where
-    the values fit (``W`` <= 50: 4 W + 4 plus a shift), ``int16`` beyond: half the memory
-    traffic of these passes, which are bound by it (level 8: 69-96 -> 57-75 ms a field)."""
+    ``2 W + 1``; in ``uint8`` where the values fit (``W`` <= 50), ``int16`` beyond (the
+    passes are bound by memory traffic; docs/speed.md has the figures)."""
     dt = jnp.uint8 if 5 * W + 4 <= 255 else jnp.int16
     far = dt(4 * W + 4)
     d = jnp.where(sites, dt(0), far)
@@ -226,12 +221,9 @@ def _line_distance(sites, axis, W, pred):
 
 
 def _box_edt(sites, pred):
-    """:func:`_sq_edt` with a window of one cell: the squared distance to the nearest site
-    in the cell's 3 x 3 x 3 box (0-3), ``_BIG`` where the box holds none, the general
-    passes' values exactly. An offset of at most one cell is its own square, so the passes
-    add 1 per axis, in ``uint8`` up to the last (which writes the int16 result): half the
-    general passes' memory traffic and one pass fewer. Level 8's inside transform alone:
-    4.3-7.1 -> 2.4-4.5 ms."""
+    """:func:`_sq_edt` with a one-cell window, the general passes' values exactly (``_BIG``
+    where the 3 x 3 x 3 box holds no site): an offset of at most one cell is its own square,
+    so each pass adds 1, in ``uint8`` until the last (half the traffic, one pass fewer)."""
     far = jnp.uint8(4)
     d = jnp.where(sites, jnp.uint8(0), far)
     box = lambda d, axis: jnp.minimum(d, jnp.minimum(_shifted(d, 1, axis, far), _shifted(d, -1, axis, far))
@@ -312,8 +304,7 @@ def _window(clamp_mm: float, cell: float) -> int:
     its distance ``d`` (cells, centre to centre) reaches ``m = clamp / cell + 0.5``, and a
     window of ``W`` is exact for every ``d < W + 1`` (the nearest site of such a cell lies
     within ``W`` on every axis) and never below the truth beyond, so ``W = ceil(m) - 1``
-    gives the same field as any wider window (``ceil(m)`` before: one more read a pass;
-    the inside's default clamp 2 cells -> 1: a doubling pass fewer, 3 reads a min-plus cell, not 5)."""
+    gives the same field as any wider window (the inside's default: one cell)."""
     return max(1, int(math.ceil(clamp_mm / cell + 0.5)) - 1)
 
 
