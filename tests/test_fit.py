@@ -1,7 +1,6 @@
 """Fitting: the torque/gradient identity, both methods on the paper's experiment, the
 reformulation on random natural poses, bad input, and the CLI."""
 
-import dataclasses
 import functools
 import json
 
@@ -322,26 +321,25 @@ def test_pick_reads_the_solves_own_evaluations(hand, field7, cams4):
     assert (got.argmin(0) == want.argmin(0)).all() and len(set(want.argmin(0).tolist())) > 1
 
 
-def test_a_solve_stops_when_it_stalls(hand, field7, scene, cams4):
-    """``stall_steps``: a solve ends (done) at the first step whose cost fell by at most
-    ``stall_rtol`` over the last ``stall_steps`` steps; with 0 the same solve runs on past
-    that step (the step-size tolerances alone do not stop it), through the same states."""
+def test_a_polish_stops_when_it_stalls(hand, field7, scene, cams4):
+    """With ``stall_steps`` set, a solve given ``stall`` (the polishes pass it) ends (done) at the first
+    step whose cost fell by at most ``stall_rtol`` over the last ``stall`` steps; given 0
+    (the hypotheses) the same program runs on past that step (the step-size tolerances
+    alone do not stop it) through the same states."""
     from jaxhand.fit import lm as L
     _, F = field7
     cov = make_coverage(scene[1], cams4)
     p0 = jnp.asarray(base_pose())
-    on = LMSettings()
-    off = dataclasses.replace(on, stall_steps=0)
-    n = L.solve_length(on)
-    _, _, tc_on, it_on, done_on, _ = L.solve_jit(hand, F, p0, p0, cov, on, n, n)
-    _, _, tc_off, it_off, _, _ = L.solve_jit(hand, F, p0, p0, cov, off, n, n)
-    it_on, m, r = int(it_on), on.stall_steps, on.stall_rtol
-    tc_on, tc_off = np.asarray(tc_on, np.float64), np.asarray(tc_off, np.float64)
+    s = LMSettings(stall_steps=5)
+    n, m, r = L.solve_length(s), s.stall_steps, s.stall_rtol
+    _, _, tc_on, it_on, done_on, _ = L.solve_jit(hand, F, p0, p0, cov, s, n, n, m)
+    _, _, tc_off, it_off, _, _ = L.solve_jit(hand, F, p0, p0, cov, s, n, n, 0)
+    it_on, tc_on, tc_off = int(it_on), np.asarray(tc_on, np.float64), np.asarray(tc_off, np.float64)
     assert bool(done_on) and m <= it_on < int(it_off)
     drop = lambda k: tc_on[k - m] - tc_on[k]  # noqa: E731
     assert drop(it_on) <= r * abs(tc_on[it_on])  # it stopped at a stall ...
     assert all(drop(k) > r * abs(tc_on[k]) for k in range(m, it_on))  # ... at the first one
-    np.testing.assert_allclose(tc_on[: it_on + 1], tc_off[: it_on + 1], rtol=1e-4)
+    np.testing.assert_array_equal(tc_on[: it_on + 1], tc_off[: it_on + 1])
     for bad in (dict(stall_steps=-1), dict(stall_steps=2.5), dict(stall_rtol=1.5)):
         with pytest.raises(FitError, match="stall"):
             LMSettings(**bad)

@@ -56,10 +56,12 @@ _N_PARTS = N_PARTS
 _DIGIT_PARTS = slice(1, 1 + len(DIGITS))
 
 
-def solve(model, field, pose0, prior, cover, settings: LMSettings, max_steps: int, cap=None):
+def solve(model, field, pose0, prior, cover, settings: LMSettings, max_steps: int, cap=None, stall=0):
     """LM from ``pose0`` (31,) for at most ``max_steps`` (static: the trace's length) steps,
-    fewer when optimistix's tolerances or a stall (``settings.stall_steps``) end it, or
-    fewer: ``cap`` (a number, traced: one compiled solve serves every round of a fit),
+    fewer when optimistix's tolerances end it, or fewer: ``cap`` (a number, traced: one
+    compiled solve serves every round of a fit), or when it stalls: ``stall`` > 0 (traced;
+    the polishes pass ``settings.stall_steps``, the hypotheses 0) ends it once its cost fell
+    by at most ``settings.stall_rtol`` over its last ``stall`` steps,
     the prior pulling toward ``prior`` (31,). Returns ``(pose, trace_pose (max_steps + 1,
     31), trace_cost (max_steps + 1,), iterations, done, parts)``; the rows after the last
     step repeat its state. Traceable (no jit of its own; :func:`solve_jit` is the jitted one).
@@ -98,9 +100,9 @@ def solve(model, field, pose0, prior, cover, settings: LMSettings, max_steps: in
         bad = ~(jnp.all(jnp.isfinite(x2)) & jnp.isfinite(cost2))
         dyn2, _ = eqx.partition(state2, eqx.is_array)
         tc = tc.at[k].set(cost2)
-        if settings.stall_steps > 0:  # a stall: no progress over the last m steps (LMSettings)
-            m = settings.stall_steps
-            term = term | ((k >= m) & (tc[jnp.maximum(k - m, 0)] - cost2 <= settings.stall_rtol * jnp.abs(cost2)))
+        if settings.stall_steps > 0:  # a stall: little progress over the last ``stall`` steps
+            little = tc[jnp.maximum(k - stall, 0)] - cost2 <= settings.stall_rtol * jnp.abs(cost2)
+            term = term | ((stall > 0) & (k >= stall) & little)
         return x2, dyn2, cost2, term | bad, k + 1, tx.at[k].set(x2), tc
 
     # Step 1 evaluates the start (optimistix accepts its first step at ``y0``), so row k of
@@ -256,7 +258,8 @@ def hypotheses_round(model, field, center, prior, cover, settings, curls, hsteps
     starts = _curl_starts(model, center, _fraction_table(curls, width or len(curls)))
     outs = _solve_starts(model, field, starts, len(curls), prior, cover, settings, length, hsteps)
     combined, tp1, tc1, it1 = _pick(outs, hsteps + 1)
-    pose, tp2, tc2, it2, done, _ = solve_jit(model, field, combined, prior, cover, settings, length, polish_steps)
+    pose, tp2, tc2, it2, done, _ = solve_jit(model, field, combined, prior, cover, settings, length, polish_steps,
+                                             settings.stall_steps)
     return pose, [(tp1, tc1, hsteps + 1), (tp2, tc2, polish_steps + 1)], [it1, it2], done
 
 
@@ -275,7 +278,8 @@ def _rounds_scanned(model, field, pose0, cover, settings, rounds, width):
         starts = _curl_starts(model, center, fr)
         outs = _solve_starts(model, field, starts, width, pose0, cover, settings, length, cap[0])
         combined, tp1, tc1, it1 = _pick(outs, length + 1)
-        pose, tp2, tc2, it2, done, _ = solve_jit(model, field, combined, pose0, cover, settings, length, cap[1])
+        pose, tp2, tc2, it2, done, _ = solve_jit(model, field, combined, pose0, cover, settings, length, cap[1],
+                                                 settings.stall_steps)
         return pose, (tp1, tc1, it1, tp2, tc2, it2, done)
 
     pose, (tp1, tc1, it1, tp2, tc2, it2, done) = jax.lax.scan(body, pose0, (table, caps))
@@ -322,7 +326,8 @@ def _lm_core(model, field, pose0, cover, settings: LMSettings):
     segments, its = [], []
     if len(curls) == 1:
         start = curl_start(model, pose0, curls[0])
-        pose, tp, tc, it, done, _ = solve_jit(model, field, start, pose0, cover, settings, length, settings.max_steps)
+        pose, tp, tc, it, done, _ = solve_jit(model, field, start, pose0, cover, settings, length, settings.max_steps,
+                                              settings.stall_steps)
         segments, its = [(tp, tc, settings.max_steps + 1)], [it]
     if len(rounds) > 1 and is_traced(pose0):
         pose, seg, it, done = _rounds_scanned(model, field, pose0, cover, settings, rounds, width)

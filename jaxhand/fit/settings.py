@@ -81,12 +81,13 @@ class LMSettings:
     start pose (per degree), ``w_couple`` the DIP ≈ ⅔ PIP coupling (per degree),
     ``w_extend`` finger MP/PIP/DIP extension past straight (per degree; within the limits,
     but the silhouettes cannot tell a straight finger from a small MP-back/PIP-forward
-    zig-zag). ``max_steps`` caps LM iterations (static); ``rtol``/``atol`` stop it, and
-    so does a stall: ``stall_steps`` > 0 ends a solve (``converged``) once its cost fell by
-    at most ``stall_rtol`` (relative) over its last ``stall_steps`` steps (0: off). The
-    coverage term's nearest-candidate switches keep LM taking tiny steps that the step-size
-    tolerances never stop: the polishes reached their plateau after 10-15 of their 30 steps
-    (docs/speed.md, "Solves that stop when they stall").
+    zig-zag). ``max_steps`` caps LM iterations (static); ``rtol``/``atol`` stop it.
+    ``stall_steps`` > 0 (default 0: off) also ends a polish (the solve after the hypotheses'
+    pick, or a single start's; ``converged``) once its cost fell by at most ``stall_rtol``
+    (relative) over its last ``stall_steps`` steps: the polishes reach their plateau after
+    10-15 of their 30 steps, and 5 halves a cold frame's kept iterations on jaxhand's own
+    mesh at the same accuracy, but stops fists and foreign hands' located fits short
+    (docs/speed.md, "Polishes that stop when they stall").
     ``starts``: the start hypotheses (objective ``full``), each a curl fraction (every
     digit's flexion DOFs moved that fraction of their upper limit) or a pair ``(proximal,
     distal)`` (finger MP and thumb CM/MP by the first, PIP/DIP and thumb IP by the
@@ -129,7 +130,7 @@ class LMSettings:
     out_rows: int = 256
     w_sil: float = 0.5
     sil_rows: int = 256
-    stall_steps: int = 5
+    stall_steps: int = 0
     stall_rtol: float = 1e-3
 
     def __post_init__(self):
