@@ -101,12 +101,13 @@ def check_result(vm, ngray, level, capacity, origin, size, allow_empty, where=""
     for lv in range(1, level):
         need = int(ngray[lv])
         if need > capacity[lv]:
+            room = suggest_capacity(need, lv, level)
             raise OctreeOverflowError(
                 f"{where}octree overflow at level {lv} ({size / 2 ** lv:g} mm octants): {need} GRAY octants, "
-                f"capacity {capacity[lv]}", suggested=suggest_capacity(need, lv, level),
-                hint=f"pass a larger capacity= (e.g. capacity={suggest_capacity(need, lv, level)}) or "
+                f"capacity {capacity[lv]}", suggested=room,
+                hint=f"pass a larger capacity= (e.g. capacity={room}) or "
                      "check the masks (a mask that covers the whole image makes everything GRAY)",
-                cli_hint=f"give --capacity {suggest_capacity(need, lv, level)} (python -m jaxhand.carve) "
+                cli_hint=f"give --capacity {room} (python -m jaxhand.carve) "
                          "or a lower --level, or check the masks (a mask that covers the whole image "
                          "makes everything GRAY)")
     if allow_empty or (np.asarray(vm.colours[-1]) >= GRAY).any():  # the usual, cheap answer
