@@ -133,6 +133,17 @@ def test_every_module_imports_alone_in_a_fresh_interpreter():
     assert r.returncode == 0, r.stdout + r.stderr
 
 
+def test_the_command_lines_start_without_the_solvers_or_the_mesh_library():
+    """Importing optimistix and lineax takes 0.3-0.5 s, trimesh (with scipy.spatial) more;
+    a process whose solves are stored programs never traces them, so the command lines
+    import them when a solve is traced or a mesh written, not at start."""
+    code = ("import sys, jaxhand, jaxhand.fit.__main__, jaxhand.sweep.cli, jaxhand.sim\n"
+            "print(sorted(m for m in ('optimistix', 'lineax', 'trimesh') if m in sys.modules))\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=600)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert r.stdout.strip().splitlines()[-1] == "[]", r.stdout
+
+
 def test_modules_and_functions_are_small():
     long_modules, long_functions = [], []
     for name, path in MODULES.items():

@@ -27,9 +27,7 @@ from __future__ import annotations
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import lineax as lx
 import numpy as np
-import optimistix as optx
 
 from ..cpu_options import FITTER_OPTIONS
 from ..errors import FitError
@@ -74,6 +72,11 @@ def solve(model, field, pose0, prior, cover, settings: LMSettings, max_steps: in
     fn = explicit_residuals(free, settings.objective, settings.forearm, settings.out_rows, settings.sil_rows,
                             parts=True)
     args = residual_args(model, field, pose0, prior, cover, settings)
+
+    # Imported here, not at the top: importing optimistix (and lineax) takes 0.3-0.5 s, and a
+    # process whose solve is a stored program (jaxhand.program_cache) never traces it.
+    import lineax as lx
+    import optimistix as optx
 
     solver = optx.LevenbergMarquardt(rtol=settings.rtol, atol=settings.atol,
                                      linear_solver=lx.Normal(lx.Cholesky()))

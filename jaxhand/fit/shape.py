@@ -48,9 +48,7 @@ import cv2
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import lineax as lx
 import numpy as np
-import optimistix as optx
 
 from ..camera import Camera, project
 from ..errors import FitError
@@ -288,6 +286,9 @@ def _joint_core(template, data, poses0, prior, theta0, G, mask, w, *, free, step
     args = _Args(template, data, poses0, prior, G, mask, w)
     fn = functools.partial(_residuals, free=free)
     y0 = (poses0[:, jnp.asarray(free)], theta0)
+    import lineax as lx  # here, not at the top: see jaxhand.fit.lm.solve
+    import optimistix as optx
+
     solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol, linear_solver=lx.Normal(lx.Cholesky()))
     sol = optx.least_squares(fn, solver, y0, args, max_steps=steps, throw=False)
     X, theta = sol.value
