@@ -17,6 +17,7 @@ import numpy as np
 from .errors import CameraError
 from .files import write_json_atomic
 from .geometry import distort
+from .tracing import f32
 
 __all__ = [
     "Camera",
@@ -125,7 +126,6 @@ def make_camera(K, R, t, *, dist=None, name="cam", width=640, height=480) -> Cam
     t = np.asarray(t, dtype=np.float64).reshape(-1)
     dist = np.zeros(5) if dist is None else np.asarray(dist, dtype=np.float64).reshape(-1)
     _check_camera(name, K, dist, R, t, width, height)
-    f32 = lambda a: jnp.asarray(a, dtype=jnp.float32)
     return Camera(f32(K), f32(dist), f32(R), f32(t), name=str(name), width=int(width), height=int(height))
 
 

@@ -42,7 +42,8 @@ def _accepted(items: tuple) -> dict | None:
         return None
     options = dict(items)
     try:
-        jax.jit(lambda x: jnp.minimum(x, 1.0), compiler_options=options)(jnp.zeros(8)).block_until_ready()
+        jax.jit(lambda x: jnp.minimum(x, 1.0), compiler_options=options).lower(
+            jax.ShapeDtypeStruct((8,), jnp.float32)).compile()  # compiled, not run: no eager programs around it
         return options
     except Exception:  # an option this jaxlib does not know: plain compilation
         return None

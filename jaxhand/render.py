@@ -17,7 +17,6 @@ from typing import Sequence
 
 import cv2
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from .camera import Camera, project
@@ -25,6 +24,7 @@ from .cpu_options import top_level_jit
 from .errors import JaxhandError
 from .hand import HandModel, skin
 from .hand.forearm import forearm_mesh, posed_forearm
+from .tracing import f32
 
 __all__ = ["project_mesh", "rasterize", "scene_mesh", "forearm_stub", "posed_vertices", "render_silhouettes",
            "render_color", "render_mesh_silhouettes", "render_mesh_color", "BLUE_RGB", "SKIN_RGB"]
@@ -40,9 +40,8 @@ def _project_all(cams_K, cams_d, cams_R, cams_t, verts):
 def project_mesh(verts, cameras: Sequence[Camera]):
     """Project (V, 3) world vertices into every camera: ``(uv (N, V, 2), depth (N, V))``
     as float64 numpy arrays."""
-    K = jnp.stack([c.K for c in cameras]); d = jnp.stack([c.dist for c in cameras])
-    R = jnp.stack([c.R for c in cameras]); t = jnp.stack([c.t for c in cameras])
-    uv, z = _project_all(K, d, R, t, jnp.asarray(verts, jnp.float32))
+    K, d, R, t = (f32(np.stack([np.asarray(getattr(c, f)) for c in cameras])) for f in ("K", "dist", "R", "t"))
+    uv, z = _project_all(K, d, R, t, f32(verts))
     return np.asarray(uv, np.float64), np.asarray(z, np.float64)
 
 
@@ -123,7 +122,7 @@ _posed_forearm_jit = top_level_jit(posed_forearm)
 
 def posed_vertices(model: HandModel, pose) -> np.ndarray:
     """The posed hand's vertices (V, 3) world mm as float64 NumPy (one jitted :func:`skin`)."""
-    return np.asarray(_skin_jit(model, jnp.asarray(pose, jnp.float32)), np.float64)
+    return np.asarray(_skin_jit(model, f32(pose)), np.float64)
 
 
 def _check_in_front(depth, cameras):
@@ -152,7 +151,7 @@ def forearm_stub(model: HandModel, pose, length: float = 260.0):
     fv, ff = forearm_mesh(model.shape.scale, length)
     if model.side == "left":
         ff = ff[:, ::-1]  # the mirror turns the winding (as the left hand model's own faces)
-    return np.asarray(_posed_forearm_jit(model, jnp.asarray(pose, jnp.float32), jnp.asarray(fv, jnp.float32)),
+    return np.asarray(_posed_forearm_jit(model, f32(pose), f32(fv)),
                       np.float64), ff
 
 

@@ -2,7 +2,8 @@
 same shapes".
 
 What it holds: :func:`is_traced` (whether a value is a tracer: the code runs inside
-``jit`` / ``vmap`` / ``grad``, not eagerly) and :func:`trace_count`, read from JAX's public monitoring events (one
+``jit`` / ``vmap`` / ``grad``, not eagerly), :func:`f32` (host data as a float32 JAX array
+without an eager device conversion, which is a program of its own) and :func:`trace_count`, read from JAX's public monitoring events (one
 ``/jax/core/compile/jaxpr_trace_duration`` event per trace, tagged with the traced
 function's name), so no jitted function has to count its own traces with a side effect.
 The listener is registered on the first call; traces before it are not counted, which is
@@ -15,9 +16,11 @@ import collections
 import threading
 
 import jax
+import jax.numpy as jnp
+import numpy as np
 from jax import monitoring
 
-__all__ = ["is_traced", "any_traced", "trace_count"]
+__all__ = ["is_traced", "any_traced", "f32", "trace_count"]
 
 _EVENT = "/jax/core/compile/jaxpr_trace_duration"
 _lock = threading.Lock()
@@ -32,6 +35,19 @@ def is_traced(x) -> bool:
 def any_traced(args, kwargs) -> bool:
     """Whether a leaf of a call's arguments is a tracer (the call is inside a trace)."""
     return any(map(is_traced, jax.tree.leaves((args, kwargs))))
+
+
+def f32(a):
+    """``a`` as a float32 JAX array. Host data (NumPy arrays, lists, numbers) is cast by
+    NumPy and transferred with ``jax.device_put``, which runs no program: ``jnp.asarray``
+    of host data runs an eager ``convert_element_type`` (float64 data) or ``stage`` (float32
+    data) on the device, a small program that each new shape traces, lowers and looks up in
+    the compilation cache (10-20 ms each, 17 of them in the README command's second run).
+    Both round to nearest, so the values are the same. JAX arrays and tracers are converted
+    by JAX."""
+    if isinstance(a, (jax.Array, jax.core.Tracer)):
+        return jnp.asarray(a, jnp.float32)
+    return jax.device_put(np.asarray(a, np.float32))
 
 
 def _listen(event: str, duration: float, **kw):

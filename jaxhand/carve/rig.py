@@ -17,9 +17,9 @@ import threading
 from collections import OrderedDict
 from typing import NamedTuple
 
-import jax.numpy as jnp
 import numpy as np
 
+from ..tracing import f32
 from .octant import NEAR_MM, pixel_bounds_np, to_pixels
 from .voxels import CHILD_BITS
 
@@ -65,7 +65,7 @@ def stacked_rig(cams) -> Rig:
     stacking 4 cameras' arrays costs more than a level 7 carve's arithmetic."""
     def make():
         npa = tuple(np.stack([np.asarray(getattr(c, f), np.float64) for c in cams]) for f in ("K", "dist", "R", "t"))
-        return Rig(tuple(cams), tuple(jnp.asarray(a, jnp.float32) for a in npa), npa)
+        return Rig(tuple(cams), tuple(f32(a) for a in npa), npa)
 
     return _cached(_RIGS, tuple(id(c) for c in cams), make, 16)
 

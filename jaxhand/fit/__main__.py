@@ -22,7 +22,6 @@ import time
 from pathlib import Path
 from typing import Callable, NamedTuple
 
-import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
@@ -32,6 +31,7 @@ from ..errors import JaxhandError
 from ..files import writable_folder, write_json_atomic
 from ..cpu_options import FITTER_OPTIONS
 from ..program_cache import cached_jit
+from ..tracing import f32
 from ..hand import DOF_NAMES, TIP_NAMES, default_hand, export_mesh, fingertips, joint_positions, mirror_hand
 from ..hand.profile import load_profile, save_profile
 from ..sim import base_pose, default_scene, named_pose, render_silhouettes
@@ -434,7 +434,7 @@ def _tips_and_joints(model, pose):
 
 def _result_doc(model, res, truth, frame, fs) -> dict:
     pose = np.asarray(res.pose, np.float64)
-    tips, joints = (np.asarray(a, np.float64) for a in _tips_and_joints(model, jnp.asarray(pose, jnp.float32)))
+    tips, joints = (np.asarray(a, np.float64) for a in _tips_and_joints(model, f32(pose)))
     it = int(res.iterations)
     doc = {
         "frame": frame, "method": res.method, "level": fs.level,
@@ -457,7 +457,7 @@ def _result_doc(model, res, truth, frame, fs) -> dict:
         # a compile of its own, ~0.3 s, on every run).
         e = pose_errors(np.asarray(res.trace_pose)[: it + 1], truth)
         ef = pose_errors(pose, truth)
-        true_tips = np.asarray(_tips_and_joints(model, jnp.asarray(truth, jnp.float32))[0], np.float64)
+        true_tips = np.asarray(_tips_and_joints(model, f32(truth))[0], np.float64)
         doc["errors"] = {"mean_deg": float(ef["mean_deg"]), "max_deg": float(ef["max_deg"]),
                          "fingertips_mm": float(np.linalg.norm(tips - true_tips, axis=-1).mean()),
                          "per_dof_deg": {DOF_NAMES[i]: float(v) for i, v in zip(FINGER_DOFS, ef["per_dof_deg"])}}

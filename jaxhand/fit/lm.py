@@ -34,7 +34,7 @@ from ..errors import FitError
 from ..field import Field
 from ..parallel import thread_map
 from ..program_cache import cached_jit
-from ..tracing import is_traced
+from ..tracing import f32, is_traced
 from ..hand import DIGITS, HandModel, skin
 from .coverage import (FOREARM_PART, N_CONTOUR, Coverage, assign_contours, candidate_parts,  # noqa: F401
                        contour_samples, coverage_candidates, coverage_residuals, empty_coverage, make_coverage)
@@ -202,7 +202,7 @@ def _fraction_table(curls, width: int) -> jnp.ndarray:
     """The curls' fractions (width, 2), padded to ``width`` rows by repeating the last one
     (a repeated hypothesis changes no pick: ties go to the first)."""
     fr = [_fractions(c) for c in curls]
-    return jnp.asarray(fr + [fr[-1]] * (width - len(fr)), jnp.float32)
+    return f32(fr + [fr[-1]] * (width - len(fr)))
 
 
 @cached_jit(cpu_options=FITTER_OPTIONS)

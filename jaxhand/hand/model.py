@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..geometry import matrix_to_rotvec, rotvec_to_matrix, so3_left_jacobian
+from ..tracing import f32
 from .mesh import build_mesh
 from .skeleton import (DIGITS, DOF_NAMES, N_DOF, HandShape, build_bones, joint_limits,
                        tip_bones)
@@ -145,7 +146,6 @@ def build_hand(shape: HandShape = HandShape()) -> HandModel:
                         break
                     k = parents[k]
     lo, hi = joint_limits()
-    f32 = lambda a: jnp.asarray(a, dtype=jnp.float32)
     mirror = np.array([1.0, -1.0, 1.0]) if shape.side == "left" else np.ones(3)
     return HandModel(
         verts=f32(verts), weights=f32(weights), bone_origin=f32(np.stack([b.origin for b in bones])),
