@@ -47,6 +47,7 @@ for name in ("jax._src.compiler", "jax._src.compilation_cache"):
 
 import sys
 import jax
+import numpy as np
 import jaxhand
 from jaxhand import compile_cache
 
@@ -58,6 +59,9 @@ if len(sys.argv) > 1:  # configure() after a first compile, as a CLI flag would 
         compile_cache.configure(sys.argv[1])
 # One jitted program named jit_skin (jax.jit here: it stays one program however skin is built).
 jax.block_until_ready(jax.jit(jaxhand.skin)(jaxhand.default_hand(), jaxhand.base_pose()))
+def tiny(x):  # a program that compiles in milliseconds
+    return x * 3.0
+jax.block_until_ready(jax.jit(tiny)(np.zeros(4, np.float32)))
 d = compile_cache.cache_dir()
 print(json.dumps({"dir": None if d is None else str(d), **counts, "hit_modules": hit_modules,
                   "written_modules": written_modules,
@@ -104,8 +108,8 @@ def test_a_second_process_loads_what_the_first_compiled(tmp_path):
     assert first["dir"] == str(default)
     assert "jit_skin" in first["written_modules"] and first["writes"] >= 1
     assert "jit_skin" not in first["hit_modules"]
-    # jaxhand's threshold keeps every program: JAX's default (1 s) would keep none of these.
-    assert first["min_compile_s"] == 0.0 and len(set(first["written_modules"])) > 1
+    # jaxhand's threshold keeps every program: JAX's default (1 s) would keep neither of these.
+    assert first["min_compile_s"] == 0.0 and "jit_tiny" in first["written_modules"]
     files = _entries(default)
     assert files, "the first process wrote nothing to the cache folder"
 
