@@ -102,7 +102,9 @@ def fit_capture(cap, settings: FitSettings, model=None) -> dict:
         ms = (time.perf_counter() - t0) * 1000
         e = np.linalg.norm(_tips(model or default_hand(), res) - _true_tips(cap, fr), axis=1)
         out[fr] = {"tip_mean": float(e.mean()), "tip_max": float(e.max()), "tips": e.round(2).tolist(),
-                   "flag": res.quality.flag, "iou": round(res.quality.iou_mean, 4), "side": res.side,
+                   "flag": res.quality.flag, "iou": round(res.quality.iou_mean, 4),
+                   "ambiguity_mm": round(res.quality.ambiguity_mm, 1), "reasons": list(res.quality.reasons),
+                   "side": res.side,
                    "index_mp_deg": math.degrees(float(res.pose[DOF_INDEX["index_mp_flex"]])), "ms": round(ms, 1)}
     return out
 

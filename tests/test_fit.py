@@ -200,6 +200,7 @@ def test_cli_default_scene_writes_results(tmp_path):
         assert key in doc
     assert doc["side"] == "right" and doc["quality"]["flag"] in ("good", "doubtful", "failed")
     assert set(doc["quality"]["views"]) == {"front", "side", "top", "oblique"}
+    assert doc["quality"]["ambiguity_mm"] == 0.0  # one start, one side: no other fit
     assert set(doc["fingertips_mm"]) == {"thumb", "index", "middle", "ring", "little"}
     assert len(doc["pose"]) == 31
     assert not list(out.glob("*.tmp")) and not list(out.glob(".*"))

@@ -67,6 +67,49 @@ def test_quality_flags_the_truth_good_and_a_flip_or_mirror_failed(cams):
     assert d["flag"] in QUALITY_FLAGS and set(d["views"]) == {c.name for c in cams}
 
 
+def test_a_frame_that_another_fit_explains_as_well_is_ambiguous(cams):
+    """with_ambiguity: another fit whose mean IoU is within ``ambiguous_iou`` of the chosen
+    one's, with the fingertips farther than ``doubtful_ambiguity_mm`` away, makes a good
+    frame doubtful; one farther in IoU, or nearer in mm, does not. fit_frame's own pick
+    (api._ambiguous) measures the fingertips of each fit with its own side's model: the
+    distance computed here from ``fingertips`` directly."""
+    import dataclasses
+    from jaxhand.fit import api
+    from jaxhand.fit.quality import with_ambiguity
+    from jaxhand.fit.result import FitResult
+    hand = default_hand()
+    p = named_pose("paper-mp10")
+    q = assess(hand, p, render_silhouettes(hand, p, cams), cams)
+    tips = np.asarray(fingertips(hand, p), np.float64)
+    th = QualityThresholds()
+    near = with_ambiguity(q, tips, [(q.iou_mean - 0.001, tips + [8.0, 0.0, 0.0])], th)
+    assert near.flag == "doubtful" and near.ambiguity_mm == pytest.approx(8.0)
+    assert "ambiguous" in near.reasons[-1] and near.to_dict()["ambiguity_mm"] == 8.0
+    far = with_ambiguity(q, tips, [(q.iou_mean - 0.01, tips + [30.0, 0.0, 0.0])], th)
+    assert far.flag == "good" and far.ambiguity_mm == 0.0 and far.reasons == q.reasons
+    close = with_ambiguity(q, tips, [(q.iou_mean, tips + [3.0, 0.0, 0.0])], th)
+    assert close.flag == "good" and close.ambiguity_mm == pytest.approx(3.0)
+    failed = dataclasses.replace(q, flag="failed")
+    assert with_ambiguity(failed, tips, [(q.iou_mean, tips + 9.0)], th).flag == "failed"
+    with pytest.raises(FitError):
+        QualityThresholds(doubtful_ambiguity_mm=0.0)
+
+    def result(pose, iou, side):
+        z = np.zeros(1, np.float32)
+        return FitResult(pose=np.asarray(pose, np.float32), trace_pose=z, trace_cost=z, trace_inside=z, iterations=0,
+                         inside_rate=1.0, ok=True, quality=dataclasses.replace(q, iou_mean=iou), side=side)
+
+    curled = np.array(p, np.float32)
+    curled[DOF_INDEX["index_pip_flex"]] += np.radians(40.0)
+    best = result(p, q.iou_mean, "right")
+    pool = [best, result(curled, q.iou_mean - 0.002, "right"), result(p, q.iou_mean - 0.5, "left")]
+    out = api._ambiguous(best, pool, [hand, default_hand("left")], FitSettings())
+    want = np.linalg.norm(np.asarray(fingertips(hand, curled)) - tips, axis=1).mean()
+    assert want > 5.0 and out.quality.ambiguity_mm == pytest.approx(want, abs=1e-3)
+    assert out.quality.flag == "doubtful"
+    assert api._ambiguous(best, [best], [hand], FitSettings()).quality.ambiguity_mm == 0.0
+
+
 @pytest.mark.parametrize("pose", ["flat", "spread"])
 def test_quality_flags_a_finger_left_out_that_the_fractions_pass(cams, pose):
     """A fit with the little finger curled into the palm where the masks show it straight

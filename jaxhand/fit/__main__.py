@@ -469,7 +469,9 @@ def _print_row(d):
     t = d["time_ms"]
     q = d["quality"]
     s = (f"  {d['frame']}: {d['method']:5s} {d['status']:9s} it {d['iterations']:3d}  {d['side']:5s} "
-         f"quality {q['flag']:8s} (IoU {q['iou_mean']:.3f}, worst view {q['iou_min']:.3f})  "
+         f"quality {q['flag']:8s} (IoU {q['iou_mean']:.3f}, worst view {q['iou_min']:.3f}"
+         + (f", another fit as good {q['ambiguity_mm']:.0f} mm away" if q.get("ambiguity_mm", 0.0) >= 1.0 else "")
+         + ")  "
          f"inside {d['inside_rate']:.3f}  "
          + (f"init {t['init']:.0f} ms  " if t.get("init") else "")
          + f"carve {t['carve']:.1f} ms  field {t['field']:.1f} ms  fit {t['fit']:.1f} ms  total {t['total']:.1f} ms")

@@ -35,8 +35,8 @@ from .init import locate, restart_starts, straightened_starts
 from .lm import fit_lm
 from .paper import fit_paper
 from .pose import check_pose
-from .quality import assess, deep_views
-from .result import FitResult
+from .quality import assess, deep_views, with_ambiguity
+from .result import FitResult, batch_fingertips
 from .settings import METHODS, FitSettings, needs_coverage
 
 __all__ = ["FitSettings", "fit_frame", "hands_for", "check_drop_views", "carve_and_field", "hand_centre", "METHODS",
@@ -145,17 +145,18 @@ def fit_frame(masks, cameras: Sequence[Camera], init_pose=None, settings: FitSet
     cov = make_coverage(masks, cameras, settings.center) if (
         settings.method == "lm" and needs_coverage("lm", settings.lm)) else None
     times["coverage"] = elapsed_ms(t0)
-    best = _fit_starts(starts, field, cov, masks, cameras, settings, times, cons)
+    pool: list = []  # every fit of the frame, for its ambiguity
+    best = _fit_starts(starts, field, cov, masks, cameras, settings, times, cons, pool)
     located = init_pose is None
     if init_pose is not None and wrist_free and best.quality.flag != "good":
         # A start that does not explain the silhouettes (turned end for end, mirrored, far
         # off): where the wrist may move, the global initialisation gets its chance too.
         alt_starts = _starts_of(known) if known is not None else _located(masks, cameras, settings, hands, times)
-        alt = _fit_starts(alt_starts, field, cov, masks, cameras, settings, times, cons)
+        alt = _fit_starts(alt_starts, field, cov, masks, cameras, settings, times, cons, pool)
         located = _better(alt, best)
         best = alt if located else best
     if located and settings.init.restart and best.quality.flag != "good":
-        best = _restarted(best, hands, field, cov, masks, cameras, settings, times, cons)
+        best = _restarted(best, hands, field, cov, masks, cameras, settings, times, cons, pool)
     late = [c for c in best.quality.disagreeing if c not in dropped]
     if settings.drop_disagreeing and late and len(cameras) - len(late) >= 2:
         # A view the fitted model explains far worse than the others (a mask of another frame
@@ -166,8 +167,27 @@ def fit_frame(masks, cameras: Sequence[Camera], init_pose=None, settings: FitSet
         t = {k: v + (0.0 if k in ("silhouettes", "total") else times.get(k, 0.0)) for k, v in best.time_ms.items()}
         t["total"] = sum(v for k, v in t.items() if k != "total")
         return dataclasses.replace(best, consistency=cons, quality=_with_notes(best.quality, late), time_ms=t), vm
+    best = _ambiguous(best, pool, hands, settings)
     times["total"] = sum(times.values())
     return dataclasses.replace(best, time_ms=times, consistency=cons, dropped=dropped), vm
+
+
+def _ambiguous(best: FitResult, pool, hands, settings: FitSettings) -> FitResult:
+    """``best`` with its quality told how ambiguous the frame is
+    (:func:`jaxhand.fit.quality.with_ambiguity`): the fingertips of the frame's other fits
+    (``pool``) that explain the silhouettes about as well, against ``best``'s."""
+    th = settings.quality
+    others = [r for r in pool if r is not best and r.quality is not None and r.quality.flag != "failed"
+              and r.quality.iou_mean >= best.quality.iou_mean - th.ambiguous_iou]
+    if not others or best.quality.flag == "failed":
+        return best
+
+    def tips(r):  # one program for every fit: poses (1, 31)
+        hand = next((h for h in hands if h.side == r.side), hands[0])
+        return np.asarray(batch_fingertips(hand, jnp.asarray(r.pose, jnp.float32)[None])[0], np.float64)
+
+    q = with_ambiguity(best.quality, tips(best), [(r.quality.iou_mean, tips(r)) for r in others], th)
+    return dataclasses.replace(best, quality=q)
 
 
 def _with_notes(q, views):
@@ -236,7 +256,8 @@ def _located(masks, cameras, settings, hands, times) -> list:
     return out
 
 
-def _restarted(best: FitResult, hands, field, cov, masks, cameras, settings: FitSettings, times, cons) -> FitResult:
+def _restarted(best: FitResult, hands, field, cov, masks, cameras, settings: FitSettings, times, cons,
+               pool=None) -> FitResult:
     """``best`` fitted again from :func:`jaxhand.fit.init.restart_starts` (a flat hand at
     its own fitted wrist, and moved a finger's width each way): the located starts' palm
     can be a few mm off, and the fingers' search from it then settles a digit in its
@@ -246,21 +267,22 @@ def _restarted(best: FitResult, hands, field, cov, masks, cameras, settings: Fit
     best (:func:`_better`)."""
     hand = next((h for h in hands if h.side == best.side), hands[0])
     starts = [(hand, p) for p in restart_starts(best.pose, settings.init.restart_shift_mm)]
-    again = _fit_starts(starts, field, cov, masks, cameras, settings, times, cons)
+    again = _fit_starts(starts, field, cov, masks, cameras, settings, times, cons, pool)
     best = again if _better(again, best) else best
     if deep_views(best.quality.views, settings.quality):
         # Part of a finger's silhouette is left out in several views: the fit with each
         # curled finger straightened in turn (a straight finger among curled ones).
         starts = [(hand, p) for p in straightened_starts(best.pose)]
         if starts:
-            again = _fit_starts(starts, field, cov, masks, cameras, settings, times, cons)
+            again = _fit_starts(starts, field, cov, masks, cameras, settings, times, cons, pool)
             best = again if _better(again, best) else best
     return best
 
 
-def _fit_starts(starts, field, cov, masks, cameras, settings: FitSettings, times, cons=None) -> FitResult:
+def _fit_starts(starts, field, cov, masks, cameras, settings: FitSettings, times, cons=None,
+                pool=None) -> FitResult:
     """The method from every ``(hand, start)``; the fit that explains the silhouettes best,
-    with its quality report. The fits run side by side (:func:`jaxhand.parallel.thread_map`;
+    with its quality report (every fit, rated, is appended to ``pool`` where given). The fits run side by side (:func:`jaxhand.parallel.thread_map`;
     the quality reports, NumPy and OpenCV work, one after the other); the wall times of
     both are added into ``times``. The best is chosen in the starts' order, so the threads
     change no result."""
@@ -286,6 +308,8 @@ def _fit_starts(starts, field, cov, masks, cameras, settings: FitSettings, times
     t0 = time.perf_counter()
     results = [rated(item) for item in zip(starts, results)]
     times["quality"] += elapsed_ms(t0)
+    if pool is not None:
+        pool.extend(results)
     best = None
     for res in results:
         if _better(res, best):

@@ -16,7 +16,11 @@ covers (:mod:`jaxhand.hand.forearm`, rigid with the wrist) are left out of all f
   ``doubtful_unexplained`` of its mask unexplained or has an IoU below ``doubtful_iou``,
   or two views (every view, with fewer) leave a part of their masks deeper than
   ``doubtful_unexplained_mm`` unexplained (a finger or a view the model does not explain:
-  one view alone may see a part of a foreign hand's palm that the model lacks);
+  one view alone may see a part of a foreign hand's palm that the model lacks), or the
+  frame is *ambiguous*: another of its fits (another start, side or restart) explains the
+  silhouettes about as well, its mean IoU within ``ambiguous_iou``, with the fingertips
+  more than ``doubtful_ambiguity_mm`` away (:func:`with_ambiguity`; a fist's MP/PIP split
+  or its thumb);
 * ``good`` otherwise.
 
 The thresholds (:class:`jaxhand.fit.settings.QualityThresholds`) are measured on the foreign-hand benchmark
@@ -26,7 +30,7 @@ jaxhand's mesh, and deliberately flipped or mirrored ones. Rendering runs at eve
 sampled at the same centres).
 
 What it holds: :class:`ViewAgreement`, :class:`Quality`, :func:`view_agreement`,
-:func:`deep_views` (the finger-left-out rule) and :func:`assess`. What it does not: the
+:func:`deep_views` (the finger-left-out rule), :func:`assess` and :func:`with_ambiguity`. What it does not: the
 thresholds (:class:`QualityThresholds`, in :mod:`jaxhand.fit.settings`), the fitting
 itself, or the checks of the input masks (:mod:`jaxhand.silhouette`).
 """
@@ -74,6 +78,7 @@ class Quality:
     iou_mean: float
     reasons: tuple = ()
     disagreeing: tuple = ()
+    ambiguity_mm: float = 0.0
 
     @property
     def iou_min(self) -> float:
@@ -85,6 +90,7 @@ class Quality:
                 "unexplained_max": round(max((v.unexplained for v in self.views), default=1.0), 4),
                 "reasons": list(self.reasons), "disagreeing_views": list(self.disagreeing),
                 "unexplained_mm_max": round(max((v.unexplained_mm for v in self.views), default=0.0), 1),
+                "ambiguity_mm": round(self.ambiguity_mm, 1),
                 "views": {v.camera: {"iou": round(v.iou, 4), "unexplained": round(v.unexplained, 4),
                                      "excess": round(v.excess, 4), "unexplained_mm": round(v.unexplained_mm, 1)}
                           for v in self.views}}
@@ -232,3 +238,23 @@ def assess(model: HandModel, pose, masks, cameras: Sequence[Camera], *, ok: bool
                        "bent away?)")
     reasons += notes
     return Quality("doubtful" if reasons else "good", views, mean, tuple(reasons), dis)
+
+
+def with_ambiguity(quality: Quality, tips, others, thresholds: QualityThresholds = QualityThresholds()) -> Quality:
+    """``quality`` of a frame's chosen fit, with its fingertips ``tips`` (5, 3) mm, told how
+    ambiguous the frame is: ``others`` are the frame's other fits as ``(mean IoU, fingertips
+    (5, 3))``. ``ambiguity_mm`` is the largest mean fingertip distance to a fit whose mean
+    IoU is within ``thresholds.ambiguous_iou`` of the chosen one's (0: none is). Above
+    ``thresholds.doubtful_ambiguity_mm`` a ``good`` flag becomes ``doubtful``. Measured on
+    the foreign-hand benchmark: the procedural fists' other fits come within 0.005 of the
+    chosen IoU with fingertips 6-15 mm away, jaxhand's own renders' none (docs/foreign_hands.md)."""
+    tips = np.asarray(tips, np.float64)
+    near = [float(np.linalg.norm(np.asarray(t, np.float64) - tips, axis=-1).mean()) for iou, t in others
+            if iou >= quality.iou_mean - thresholds.ambiguous_iou]
+    amb = max(near, default=0.0)
+    q = dataclasses.replace(quality, ambiguity_mm=amb)
+    if amb > thresholds.doubtful_ambiguity_mm and q.flag == "good":
+        q = dataclasses.replace(q, flag="doubtful", reasons=q.reasons + (
+            f"ambiguous: another fit explains the silhouettes about as well (mean IoU within "
+            f"{thresholds.ambiguous_iou:g}) with the fingertips {amb:.0f} mm away",))
+    return q

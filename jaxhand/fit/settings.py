@@ -197,7 +197,10 @@ class QualityThresholds:
     ``good_iou``, some view's is below ``doubtful_iou`` or some view leaves more than
     ``doubtful_unexplained`` of its mask unexplained, or two views (every view, with
     fewer) leave a part of their masks deeper than ``doubtful_unexplained_mm`` (mm at the
-    hand) unexplained; ``good`` otherwise. Measured on the foreign-hand benchmark (docs/foreign_hands.md)."""
+    hand) unexplained, or another fit of the frame whose mean IoU is within
+    ``ambiguous_iou`` of the chosen one's puts the fingertips more than
+    ``doubtful_ambiguity_mm`` (mean, mm) away; ``good`` otherwise. Measured on the
+    foreign-hand benchmark (docs/foreign_hands.md)."""
 
     good_iou: float = 0.88
     doubtful_iou: float = 0.75
@@ -205,12 +208,17 @@ class QualityThresholds:
     doubtful_unexplained: float = 0.20
     failed_unexplained: float = 0.30
     doubtful_unexplained_mm: float = 22.0
+    ambiguous_iou: float = 0.005
+    doubtful_ambiguity_mm: float = 5.0
 
     def __post_init__(self):
         if not (0 <= self.failed_iou <= self.doubtful_iou <= self.good_iou <= 1) or not (
                 0 <= self.doubtful_unexplained <= self.failed_unexplained <= 1):
             raise FitError(f"QualityThresholds: need 0 <= failed_iou <= doubtful_iou <= good_iou <= 1 and "
                            f"0 <= doubtful_unexplained <= failed_unexplained <= 1, got {self}")
+        if not (self.ambiguous_iou >= 0 and self.doubtful_ambiguity_mm > 0):
+            raise FitError("QualityThresholds: need ambiguous_iou >= 0 and doubtful_ambiguity_mm > 0 mm, "
+                           f"got {self.ambiguous_iou}, {self.doubtful_ambiguity_mm}")
         if not self.doubtful_unexplained_mm > 0:
             raise FitError("QualityThresholds: doubtful_unexplained_mm must be > 0 mm, "
                            f"got {self.doubtful_unexplained_mm}")
