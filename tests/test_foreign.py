@@ -258,7 +258,8 @@ def test_a_located_fit_that_is_not_good_is_fitted_again_from_its_own_wrist(cams,
     """Where the global initialisation's start is poor (here: every finger curled to its
     limit, the wrist 15 mm off), the fit from it is flagged; ``InitSettings.restart`` fits
     again from a flat hand at the fitted wrist and keeps the better fit, which recovers the
-    hand. A fit that is good from the start is not fitted again."""
+    hand. A fit that is good from the start is fitted once more from a flat hand at its own
+    wrist (``InitSettings.recheck``), unshifted; with ``recheck`` off, not again."""
     import dataclasses
     import jaxhand.fit.api as api
     hand = default_hand()
@@ -271,17 +272,36 @@ def test_a_located_fit_that_is_not_good_is_fitted_again_from_its_own_wrist(cams,
     monkeypatch.setattr(api, "_located", lambda masks, cameras, settings, hands, times: [(hands[0], bad)])
     calls = []
     restarted = api._restarted
-    monkeypatch.setattr(api, "_restarted", lambda best, *a: calls.append(best.quality.flag) or restarted(best, *a))
+    monkeypatch.setattr(api, "_restarted", lambda best, *a, **k: calls.append((best.quality.flag, k.get("shift_mm")))
+                        or restarted(best, *a, **k))
     fs = FitSettings(side="right")
     off = dataclasses.replace(fs, init=dataclasses.replace(fs.init, restart=False))
     res0, _ = fit_frame(masks, cams, None, off, model=hand)
     assert res0.quality.flag != "good" and _tip_error(res0, true_tips).mean() > 20.0 and not calls
     res, _ = fit_frame(masks, cams, None, fs, model=hand)
-    assert calls == [res0.quality.flag]
+    assert calls == [(res0.quality.flag, None)]  # the full restart: the settings' shifts
     assert res.quality.flag == "good" and _tip_error(res, true_tips).mean() < 4.0
     monkeypatch.setattr(api, "_located", lambda masks, cameras, settings, hands, times: [(hands[0], p)])
     res2, _ = fit_frame(masks, cams, None, fs, model=hand)
-    assert res2.quality.flag == "good" and len(calls) == 1  # good from the start: no second fit
+    assert res2.quality.flag == "good" and calls[1:] == [("good", 0.0)]  # good: one recheck, unshifted
+    no = dataclasses.replace(fs, init=dataclasses.replace(fs.init, recheck=False))
+    res3, _ = fit_frame(masks, cams, None, no, model=hand)
+    assert res3.quality.flag == "good" and len(calls) == 2  # no recheck: no second fit
+    with pytest.raises(FitError):
+        dataclasses.replace(fs.init, recheck="yes")
+
+
+def test_a_good_located_fit_with_a_finger_curled_is_rechecked(cams):
+    """One of jaxhand's own random poses whose located fit curls the middle finger where the
+    masks show it straight, at a mean IoU of 0.95 (flagged good, the middle fingertip 48 mm
+    off; docs/foreign_hands.md): the recheck from a flat hand at the fitted wrist finds it."""
+    from jaxhand.poses import random_poses
+    hand = default_hand()
+    p = np.asarray(random_poses(8, seed=3))[3]
+    masks = render_silhouettes(hand, p, cams)
+    res, _ = fit_frame(masks, cams, None, FitSettings(side="right"), model=hand)
+    e = _tip_error(res, np.asarray(fingertips(hand, jnp.asarray(p))))
+    assert res.quality.flag == "good" and e.max() < 5.0 and e.mean() < 2.0, e
 
 
 def test_a_finger_left_out_is_fitted_again_straightened(cams, monkeypatch):

@@ -157,6 +157,8 @@ def fit_frame(masks, cameras: Sequence[Camera], init_pose=None, settings: FitSet
         best = alt if located else best
     if located and settings.init.restart and best.quality.flag != "good":
         best = _restarted(best, hands, field, cov, masks, cameras, settings, times, cons, pool)
+    elif located and settings.init.recheck and best.quality.flag == "good":
+        best = _restarted(best, hands, field, cov, masks, cameras, settings, times, cons, pool, shift_mm=0.0)
     late = [c for c in best.quality.disagreeing if c not in dropped]
     if settings.drop_disagreeing and late and len(cameras) - len(late) >= 2:
         # A view the fitted model explains far worse than the others (a mask of another frame
@@ -257,7 +259,7 @@ def _located(masks, cameras, settings, hands, times) -> list:
 
 
 def _restarted(best: FitResult, hands, field, cov, masks, cameras, settings: FitSettings, times, cons,
-               pool=None) -> FitResult:
+               pool=None, shift_mm=None) -> FitResult:
     """``best`` fitted again from :func:`jaxhand.fit.init.restart_starts` (a flat hand at
     its own fitted wrist, and moved a finger's width each way): the located starts' palm
     can be a few mm off, and the fingers' search from it then settles a digit in its
@@ -266,7 +268,8 @@ def _restarted(best: FitResult, hands, field, cov, masks, cameras, settings: Fit
     :func:`jaxhand.fit.init.straightened_starts`. The fit that explains the silhouettes
     best (:func:`_better`)."""
     hand = next((h for h in hands if h.side == best.side), hands[0])
-    starts = [(hand, p) for p in restart_starts(best.pose, settings.init.restart_shift_mm)]
+    shift = settings.init.restart_shift_mm if shift_mm is None else shift_mm
+    starts = [(hand, p) for p in restart_starts(best.pose, shift)]
     again = _fit_starts(starts, field, cov, masks, cameras, settings, times, cons, pool)
     best = again if _better(again, best) else best
     if deep_views(best.quality.views, settings.quality):

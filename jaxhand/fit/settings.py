@@ -169,7 +169,9 @@ class InitSettings:
     own fitted wrist and, ``restart_shift_mm`` > 0, at that wrist moved by that much along
     the hand's radial and distal axes (5 more fits; 0: the one), and the fit that explains
     the silhouettes best is kept (a palm a few mm off can put a finger in its neighbour's
-    place: docs/foreign_hands.md)."""
+    place: docs/foreign_hands.md); ``recheck``: a located fit that is ``good`` is fitted
+    once more from a flat hand at its own wrist, and the better of the two kept (a good
+    IoU can hide one finger curled where the masks show it straight)."""
 
     level: int = 6
     turns: int = 4
@@ -178,8 +180,11 @@ class InitSettings:
     keep: int = 3
     restart: bool = True
     restart_shift_mm: float = 18.0
+    recheck: bool = True
 
     def __post_init__(self):
+        if not isinstance(self.recheck, bool):
+            raise FitError(f"InitSettings: recheck must be true or false, got {self.recheck!r}")
         if not isinstance(self.restart, bool) or not (0.0 <= float(self.restart_shift_mm) <= 100.0):
             raise FitError(f"InitSettings: restart must be true or false and restart_shift_mm in [0, 100] mm, "
                            f"got {self.restart!r}, {self.restart_shift_mm!r}")
