@@ -3,7 +3,8 @@ same shapes".
 
 What it holds: :func:`is_traced` (whether a value is a tracer: the code runs inside
 ``jit`` / ``vmap`` / ``grad``, not eagerly), :func:`f32` (host data as a float32 JAX array
-without an eager device conversion, which is a program of its own) and :func:`trace_count`, read from JAX's public monitoring events (one
+without an eager device conversion, which is a program of its own) and
+:func:`trace_count`, read from JAX's public monitoring events (one
 ``/jax/core/compile/jaxpr_trace_duration`` event per trace, tagged with the traced
 function's name), so no jitted function has to count its own traces with a side effect.
 The listener is registered on the first call; traces before it are not counted, which is
@@ -42,7 +43,7 @@ def f32(a):
     NumPy and transferred with ``jax.device_put``, which runs no program: ``jnp.asarray``
     of host data runs an eager ``convert_element_type`` (float64 data) or ``stage`` (float32
     data) on the device, a small program that each new shape traces, lowers and looks up in
-    the compilation cache (10-20 ms each, 17 of them in the README command's second run).
+    the compilation cache (about 10 ms each, 17 of them in the README command's second run).
     Both round to nearest, so the values are the same. JAX arrays and tracers are converted
     by JAX."""
     if isinstance(a, (jax.Array, jax.core.Tracer)):

@@ -174,6 +174,11 @@ def fit_frame(masks, cameras: Sequence[Camera], init_pose=None, settings: FitSet
     return dataclasses.replace(best, time_ms=times, consistency=cons, dropped=dropped), vm
 
 
+def _hand_of(hands, res: FitResult) -> HandModel:
+    """The model of ``hands`` that ``res`` was fitted with (its side; the first where none is)."""
+    return next((h for h in hands if h.side == res.side), hands[0])
+
+
 def _ambiguous(best: FitResult, pool, hands, settings: FitSettings) -> FitResult:
     """``best`` with its quality told how ambiguous the frame is
     (:func:`jaxhand.fit.quality.with_ambiguity`): the fingertips of the frame's other fits
@@ -185,8 +190,7 @@ def _ambiguous(best: FitResult, pool, hands, settings: FitSettings) -> FitResult
         return best
 
     def tips(r):  # one program for every fit: poses (1, 31)
-        hand = next((h for h in hands if h.side == r.side), hands[0])
-        return np.asarray(batch_fingertips(hand, jnp.asarray(r.pose, jnp.float32)[None])[0], np.float64)
+        return np.asarray(batch_fingertips(_hand_of(hands, r), jnp.asarray(r.pose, jnp.float32)[None])[0], np.float64)
 
     q = with_ambiguity(best.quality, tips(best), [(r.quality.iou_mean, tips(r)) for r in others], th)
     return dataclasses.replace(best, quality=q)
@@ -266,8 +270,9 @@ def _restarted(best: FitResult, hands, field, cov, masks, cameras, settings: Fit
     neighbour's place. Where the best of those still leaves a finger's silhouette out
     (:func:`jaxhand.fit.quality.deep_views`), also from
     :func:`jaxhand.fit.init.straightened_starts`. The fit that explains the silhouettes
-    best (:func:`_better`)."""
-    hand = next((h for h in hands if h.side == best.side), hands[0])
+    best (:func:`_better`). ``shift_mm``: the restarts' shift instead of the settings' (0:
+    the flat hand alone, the recheck of a good fit); ``pool`` collects every fit."""
+    hand = _hand_of(hands, best)
     shift = settings.init.restart_shift_mm if shift_mm is None else shift_mm
     starts = [(hand, p) for p in restart_starts(best.pose, shift)]
     again = _fit_starts(starts, field, cov, masks, cameras, settings, times, cons, pool)
@@ -285,8 +290,9 @@ def _restarted(best: FitResult, hands, field, cov, masks, cameras, settings: Fit
 def _fit_starts(starts, field, cov, masks, cameras, settings: FitSettings, times, cons=None,
                 pool=None) -> FitResult:
     """The method from every ``(hand, start)``; the fit that explains the silhouettes best,
-    with its quality report (every fit, rated, is appended to ``pool`` where given). The fits run side by side (:func:`jaxhand.parallel.thread_map`;
-    the quality reports, NumPy and OpenCV work, one after the other); the wall times of
+    with its quality report (every fit, rated, is appended to ``pool`` where given). The
+    fits run side by side (:func:`jaxhand.parallel.thread_map`; the quality reports, NumPy
+    and OpenCV work, one after the other); the wall times of
     both are added into ``times``. The best is chosen in the starts' order, so the threads
     change no result."""
 

@@ -247,7 +247,7 @@ def with_ambiguity(quality: Quality, tips, others, thresholds: QualityThresholds
     IoU is within ``thresholds.ambiguous_iou`` of the chosen one's (0: none is). Above
     ``thresholds.doubtful_ambiguity_mm`` a ``good`` flag becomes ``doubtful``. Measured on
     the foreign-hand benchmark: the procedural fists' other fits come within 0.005 of the
-    chosen IoU with fingertips 6-15 mm away, jaxhand's own renders' none (docs/foreign_hands.md)."""
+    chosen IoU with fingertips 6-21 mm away, jaxhand's own renders' none (docs/foreign_hands.md)."""
     tips = np.asarray(tips, np.float64)
     near = [float(np.linalg.norm(np.asarray(t, np.float64) - tips, axis=-1).mean()) for iou, t in others
             if iou >= quality.iou_mean - thresholds.ambiguous_iou]
