@@ -169,8 +169,10 @@ class Located(NamedTuple):
 
 
 def locate(masks, cameras: Sequence[Camera], settings: FitSettings, models: Sequence[HandModel]) -> list:
-    """The best starts over every hand model (one per candidate side), best first, at most
-    ``settings.init.keep``: carve at ``settings.init.level``, refine
+    """The best starts over every hand model (one per candidate side), best first:
+    ``settings.init.keep`` of them, and the best of each model that has none among those
+    (a side is never left unfitted: with 3 views a mirrored hand's short solves can all
+    score above the true side's best). Carve at ``settings.init.level``, refine
     :func:`start_hypotheses` by a short solve with the wrist free, score each by its
     silhouettes' mean IoU with ``masks``."""
     ini = settings.init
@@ -189,7 +191,12 @@ def locate(masks, cameras: Sequence[Camera], settings: FitSettings, models: Sequ
               for p, c in zip(poses, costs)]
         scores = np.array([q.iou_mean for q in qs])
         out += [Located(model, poses[k], qs[k], scores) for k in range(len(qs))]
-    return sorted(out, key=lambda c: -c.quality.iou_mean)[: ini.keep]
+    ranked = sorted(out, key=lambda c: -c.quality.iou_mean)
+    kept = ranked[: ini.keep]
+    for model in models:
+        if not any(c.model is model for c in kept):
+            kept.append(next(c for c in ranked if c.model is model))
+    return kept
 
 
 def init_from_voxels(vm, model: HandModel, field, lm_settings, coverage=None) -> np.ndarray:
