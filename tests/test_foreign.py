@@ -304,6 +304,59 @@ def test_a_good_located_fit_with_a_finger_curled_is_rechecked(cams):
     assert res.quality.flag == "good" and e.max() < 5.0 and e.mean() < 2.0, e
 
 
+def test_a_curled_finger_fitted_straight_is_fitted_again_curled(cams, monkeypatch):
+    """``victory`` (index and middle straight, ring and little curled) fitted with the ring
+    finger straight, laid beside the middle one, as its located fit and restarts end
+    (docs/foreign_hands.md; stood in for here: every start is that pose): the frame is not
+    good, so (``InitSettings.curl``, on by default) the fit is also started with each
+    straight finger curled (``curled_starts``), which recovers the ring finger. Without
+    them it stays wrong and flagged."""
+    import dataclasses
+    import jaxhand.fit.api as api
+    from jaxhand.fit.init import curled_starts
+    hand = default_hand()
+    p = named_pose("victory")
+    masks = render_silhouettes(hand, p, cams)
+    true_tips = np.asarray(fingertips(hand, jnp.asarray(p)))
+    bad = np.array(p, np.float32)
+    for j in ("mp_flex", "pip_flex", "dip_flex"):
+        bad[DOF_INDEX[f"ring_{j}"]] = 0.0
+    assert len(curled_starts(bad, hand.upper)) == 3 and len(curled_starts(p, hand.upper)) == 2
+    monkeypatch.setattr(api, "_located", lambda masks, cameras, settings, hands, times: [(hands[0], bad)])
+    monkeypatch.setattr(api, "restart_starts", lambda pose, shift: bad[None])
+    fs = FitSettings(side="right")
+    off = dataclasses.replace(fs, init=dataclasses.replace(fs.init, curl=False))
+    res0, _ = fit_frame(masks, cams, None, off, model=hand)
+    assert _tip_error(res0, true_tips)[3] > 30.0 and res0.quality.flag != "good"
+    res, _ = fit_frame(masks, cams, None, fs, model=hand)
+    e = _tip_error(res, true_tips)
+    assert res.quality.flag == "good" and e[3] < 5.0 and e.max() < 6.0, e
+    with pytest.raises(FitError):
+        dataclasses.replace(fs.init, curl=1)
+
+
+def test_a_located_frame_fits_both_sides(monkeypatch):
+    """``point`` seen by 3 views, side ``auto``: the three best located starts (by IoU
+    after their short solves) are all a mirrored left hand; the best right start is kept
+    as well, and the fit finds the right hand (docs/foreign_hands.md). Its index, the
+    straight finger, within 5 mm."""
+    import jaxhand.fit.api as api
+    from jaxhand.fit.init import locate
+    hand = default_hand()
+    cams3 = rig("3view")
+    p = named_pose("point")
+    masks = render_silhouettes(hand, p, cams3)
+    fs = FitSettings(side="auto")
+    hands = api.hands_for(fs, hand)
+    found = locate(masks, cams3, fs, hands)
+    sides = [c.model.side for c in found]
+    assert sides[: fs.init.keep] == ["left"] * fs.init.keep and sides[fs.init.keep:] == ["right"], sides
+    monkeypatch.setattr(api, "locate", lambda *a: found)  # located once
+    res, _ = fit_frame(masks, cams3, None, fs, model=hand)
+    e = _tip_error(res, np.asarray(fingertips(hand, jnp.asarray(p))))
+    assert res.side == "right" and res.quality.flag == "good" and e[1] < 5.0, (res.side, e)
+
+
 def test_a_finger_left_out_is_fitted_again_straightened(cams, monkeypatch):
     """A straight index among curled fingers (``point``) fitted with the index curled into
     the palm, as the located start and the flat restart both end on procedural5's

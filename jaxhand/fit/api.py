@@ -31,7 +31,7 @@ from ..cpu_options import FITTER_OPTIONS
 from ..parallel import thread_map
 from ..program_cache import cached_jit
 from .coverage import make_coverage
-from .init import locate, restart_starts, straightened_starts
+from .init import curled_starts, locate, restart_starts, straightened_starts
 from .lm import fit_lm
 from .paper import fit_paper
 from .pose import check_pose
@@ -281,6 +281,13 @@ def _restarted(best: FitResult, hands, field, cov, masks, cameras, settings: Fit
         # Part of a finger's silhouette is left out in several views: the fit with each
         # curled finger straightened in turn (a straight finger among curled ones).
         starts = [(hand, p) for p in straightened_starts(best.pose)]
+        if starts:
+            again = _fit_starts(starts, field, cov, masks, cameras, settings, times, cons, pool)
+            best = again if _better(again, best) else best
+    if shift_mm is None and settings.init.curl and best.quality.flag != "good":
+        # Still not good: the fit with each straight finger curled in turn (a curled finger
+        # laid straight beside its neighbour, whose silhouette hides it).
+        starts = [(hand, p) for p in curled_starts(best.pose, hand.upper)]
         if starts:
             again = _fit_starts(starts, field, cov, masks, cameras, settings, times, cons, pool)
             best = again if _better(again, best) else best

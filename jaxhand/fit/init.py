@@ -13,7 +13,7 @@ each candidate side.
 
 What it holds: :func:`pca_hypotheses` (the older four PCA starts), :func:`start_hypotheses`,
 :func:`refine_starts`, :func:`locate`, the restarts of a located fit that is not good
-(:func:`restart_starts`, :func:`straightened_starts`), and :func:`init_from_voxels` (the
+(:func:`restart_starts`, :func:`straightened_starts`, :func:`curled_starts`), and :func:`init_from_voxels` (the
 best PCA start by voxel cost, kept for callers without masks). It does not fit the fingers (that is
 :func:`jaxhand.fit.api.fit_frame`'s full solve from the start it returns).
 """
@@ -41,7 +41,7 @@ from .pose import WRIST_R, WRIST_T
 from .quality import Quality, assess
 from .settings import FitSettings, LMSettings
 
-__all__ = ["pca_hypotheses", "start_hypotheses", "restart_starts", "straightened_starts", "refine_starts", "Located",
+__all__ = ["pca_hypotheses", "start_hypotheses", "restart_starts", "straightened_starts", "curled_starts", "refine_starts", "Located",
            "locate",
            "init_from_voxels"]
 
@@ -144,6 +144,31 @@ def straightened_starts(pose, min_deg: float = STRAIGHTEN_MIN_DEG) -> np.ndarray
             out.append(p)
     return np.stack(out) if out else np.zeros((0, N_DOF), np.float32)
 
+
+
+#: The curl of a straight finger's restart (:func:`curled_starts`): this fraction of each
+#: of its flexions' upper limits.
+CURL_FRACTION = 0.5
+
+
+def curled_starts(pose, upper, min_deg: float = STRAIGHTEN_MIN_DEG, fraction: float = CURL_FRACTION) -> np.ndarray:
+    """The mirror of :func:`straightened_starts`: ``pose`` with one straight finger (MP +
+    PIP + DIP flexion below ``min_deg``) at a time curled (its three flexions ``fraction``
+    of ``upper``, the model's limits (31,); its spread kept), the rest kept (K, 31), K =
+    0-4. A curled finger among straight ones can be fitted straight, laid beside its
+    neighbour where the silhouettes of the two overlap, and the search from a flat hand
+    straightens it again; from the fit with that finger curled it curls into its place
+    (docs/foreign_hands.md)."""
+    pose = np.asarray(pose, np.float32)
+    upper = np.asarray(upper, np.float32)
+    out = []
+    for f in FINGERS:
+        flex = [DOF_INDEX[f"{f}_{j}_flex"] for j in ("mp", "pip", "dip")]
+        if math.degrees(float(pose[flex].sum())) < min_deg:
+            p = pose.copy()
+            p[flex] = fraction * upper[flex]
+            out.append(p)
+    return np.stack(out) if out else np.zeros((0, N_DOF), np.float32)
 
 @top_level_jit(static_argnames=("settings",))
 def refine_starts(model, field, starts, cover, settings: LMSettings):

@@ -171,7 +171,10 @@ class InitSettings:
     the silhouettes best is kept (a palm a few mm off can put a finger in its neighbour's
     place: docs/foreign_hands.md); ``recheck``: a located fit that is ``good`` is fitted
     once more from a flat hand at its own wrist, and the better of the two kept (a good
-    IoU can hide one finger curled where the masks show it straight)."""
+    IoU can hide one finger curled where the masks show it straight); ``curl``: a located
+    fit still not ``good`` after its restarts is fitted again with each straight finger
+    curled in turn (:func:`jaxhand.fit.init.curled_starts`; a curled finger can be fitted
+    straight, laid beside its neighbour), and the better kept."""
 
     level: int = 6
     turns: int = 4
@@ -181,10 +184,12 @@ class InitSettings:
     restart: bool = True
     restart_shift_mm: float = 18.0
     recheck: bool = True
+    curl: bool = True
 
     def __post_init__(self):
-        if not isinstance(self.recheck, bool):
-            raise FitError(f"InitSettings: recheck must be true or false, got {self.recheck!r}")
+        for name in ("recheck", "curl"):
+            if not isinstance(getattr(self, name), bool):
+                raise FitError(f"InitSettings: {name} must be true or false, got {getattr(self, name)!r}")
         if not isinstance(self.restart, bool) or not (0.0 <= float(self.restart_shift_mm) <= 100.0):
             raise FitError(f"InitSettings: restart must be true or false and restart_shift_mm in [0, 100] mm, "
                            f"got {self.restart!r}, {self.restart_shift_mm!r}")
