@@ -394,6 +394,30 @@ def test_carving_twice_compiles_once():
     assert programs() == n + 1
 
 
+def test_a_carve_read_at_a_coarser_level_is_that_carve():
+    """The octree's levels up to ``l`` of a finer carve are the carve to ``l``
+    (``occupancy(l)``, ``n_occupied_at(l)``); ``carve_complete_to`` reads them even where
+    a level past ``l`` overflowed, and raises where one before it did."""
+    cams, masks, _ = small_masks(SIM[1] if SIM else "spread")
+    v5, v6 = C.carve(masks, cams, level=5), C.carve(masks, cams, level=6)
+    np.testing.assert_array_equal(v6.occupancy(5), v5.occupancy())
+    np.testing.assert_array_equal(v6.occupancy(6), v6.occupancy())
+    assert v6.n_occupied_at(5) == v5.n_occupied == int(v6.occupancy(5).sum()) and v6.occupancy(0).all()
+    gray5 = int(v6.n_gray[5])
+    tight = list(C.resolve_capacity(None, 6, 512.0))
+    tight[5] = gray5 // 2  # level 6's octants overflow: level 5 is whole
+    with pytest.raises(C.OctreeOverflowError, match="level 5"):
+        C.carve(masks, cams, level=6, capacity=tuple(tight))
+    vc = C.carve_complete_to(masks, cams, 5, level=6, capacity=tuple(tight))
+    np.testing.assert_array_equal(vc.occupancy(5), v5.occupancy())
+    with pytest.raises(C.OctreeOverflowError, match="level 5"):
+        C.carve_complete_to(masks, cams, 6, level=6, capacity=tuple(tight))
+    with pytest.raises(CarveError, match="complete"):
+        C.carve_complete_to(masks, cams, 7, level=6)
+    with pytest.raises(CarveError, match="level must be"):
+        v6.occupancy(7)
+
+
 def test_batch_equals_frames():
     cams, m1, _ = small_masks(SIM[0] if SIM else "open")
     m2 = small_masks(SIM[1] if SIM else "curled")[1]

@@ -4,6 +4,7 @@ view that disagrees with the others, units mistakes, messages in the user's lang
 
 from __future__ import annotations
 
+import importlib
 import warnings
 
 import numpy as np
@@ -126,13 +127,18 @@ def test_a_shifted_view_is_named_before_the_fit(cams, pinch):
     side = next(v for v in c.views if v.camera == "side")
     assert side.explained < 0.6 and all(v.explained > 0.6 for v in c.views if v.camera in ("front", "oblique"))
     assert "side" in c.to_dict()["disagreeing"]
-    # the count of every view's hull read from the fit's own level-7 carve: the same
-    # report as carving the views again at level 6
+    # the count of every view's hull read from the fit's own level-7 carve, and each view
+    # left out through the fit's own program (that view's mask all hand), read at level 6:
+    # the same report as carving the other views alone at level 6
+    consistency = importlib.import_module("jaxhand.carve.consistency")
     for m in (pinch, shifted):
         vm7 = carve(m, cams, level=7, allow_empty=True)
         assert vm7.n_occupied_at(6) == carve(m, cams, level=6, allow_empty=True).n_occupied
         assert vm7.n_occupied_at(7) == vm7.n_occupied
-        assert view_consistency(m, cams, full=vm7) == view_consistency(m, cams)
+        alone = view_consistency(m, cams)
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(consistency, "carve_with_room", None)  # nothing carved alone
+            assert view_consistency(m, cams, full=vm7) == alone
     with pytest.raises(CarveError, match="same workspace"):
         view_consistency(pinch, cams, full=carve(pinch, cams, level=7, center=np.add(WORKSPACE_CENTER, (5.0, 0, 0))))
 

@@ -42,7 +42,7 @@ This file only re-exports; it holds no code.
 """
 
 from ..errors import CarveError, OctreeOverflowError, SilhouetteError
-from .api import carve, carve_batch, carve_with_room, trace_count
+from .api import carve, carve_batch, carve_complete_to, carve_with_room, trace_count
 from .capacity import HEAD_LEVELS, default_capacity, resolve_capacity
 from .checks import workspace_bounds
 from .cli import main
@@ -61,6 +61,7 @@ __all__ = [
     "VoxelModel",
     "carve",
     "carve_with_room",
+    "carve_complete_to",
     "carve_batch",
     "carve_dense",
     "carve_numpy",

@@ -1,6 +1,7 @@
 """The public carving functions: :func:`carve` (one frame), :func:`carve_with_room` (the
-same, given more room after an octree overflow), :func:`carve_batch` (frames of the same
-shapes, one vmapped computation), and :func:`trace_count`.
+same, given more room after an octree overflow), :func:`carve_complete_to` (the same, read
+only to a coarser level), :func:`carve_batch` (frames of the same shapes, one vmapped
+computation), and :func:`trace_count`.
 
 Each checks its inputs with clear errors, makes the summed-area tables on the host, runs
 the cached jitted core and checks the result (an overflow names the level and capacity;
@@ -16,7 +17,7 @@ from typing import NamedTuple, Sequence
 import numpy as np
 
 from .. import tracing
-from ..errors import OctreeOverflowError
+from ..errors import CarveError, OctreeOverflowError
 from ..camera import WORKSPACE_CENTER, WORKSPACE_SIZE_MM, Camera
 from .capacity import effective_capacity, resolve_capacity
 from .checks import check_empty, check_inputs, check_result, check_views, workspace_bounds
@@ -26,7 +27,7 @@ from .rig import Rig, Setup, rig_setup, root_diag, stacked_rig
 from .tables import reused_summed_area_tables, summed_area_tables
 from .voxels import VoxelModel
 
-__all__ = ["carve", "carve_batch", "trace_count"]
+__all__ = ["carve", "carve_complete_to", "carve_batch", "trace_count"]
 
 _CORES = {"carve": carve_core.__name__, "dense": dense_core.__name__}
 
@@ -83,13 +84,32 @@ def carve(masks, cameras: Sequence[Camera], *, level: int = 7, center=WORKSPACE_
     that does not see the workspace or has part of it behind, hand pixels outside the
     workspace's projection, and silhouettes with no common volume.
     """
+    return _carve_frame(masks, cameras, level, center, size, capacity, pad, allow_empty, level)
+
+
+def carve_complete_to(masks, cameras: Sequence[Camera], complete: int, *, level: int = 7,
+                      center=WORKSPACE_CENTER, size: float = WORKSPACE_SIZE_MM, capacity=None,
+                      pad: float = 1.0) -> VoxelModel:
+    """:func:`carve` (empty results allowed) for a caller that reads only the octree's
+    levels up to ``complete`` (:meth:`VoxelModel.occupancy` and
+    :meth:`VoxelModel.n_occupied_at` at that level, which equal a carve to ``complete``):
+    an overflow past it is not an error, one at or before it raises as :func:`carve` does.
+    Carving to ``level`` with the capacity of another carve of the same shapes runs that
+    carve's compiled program (the view check reads level 6 from the fit's level-7 program:
+    one program fewer to compile)."""
+    if not 1 <= int(complete) <= int(level):
+        raise CarveError(f"carve_complete_to: complete must be in 1..{level}, got {complete}")
+    return _carve_frame(masks, cameras, level, center, size, capacity, pad, True, int(complete))
+
+
+def _carve_frame(masks, cameras, level, center, size, capacity, pad, allow_empty, complete) -> VoxelModel:
     job = _prepare(masks, cameras, level, center, size, capacity, pad, batched=False)
     H, W = job.masks.shape[-2:]
     sat = reused_summed_area_tables(job.masks)
     check_empty(sat, job.cameras, allow_empty)
     check_views(root_diag(job.setup.rects, sat, H, W), job.cameras, job.origin, job.size)
     vm, ngray = _run_core(job, sat, batched=False)
-    check_result(vm, ngray, job.level, job.capacity, job.origin, job.size, allow_empty)
+    check_result(vm, ngray, complete, job.capacity, job.origin, job.size, allow_empty)
     return vm
 
 

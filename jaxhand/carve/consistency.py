@@ -29,10 +29,10 @@ from typing import Sequence
 import numpy as np
 
 from ..camera import WORKSPACE_CENTER, WORKSPACE_SIZE_MM, Camera, project_numpy
-from ..errors import CarveError
+from ..errors import CarveError, OctreeOverflowError
 from ..parallel import thread_map
 from ..render import rasterize
-from .api import carve_with_room
+from .api import carve_complete_to, carve_with_room
 from .checks import workspace_bounds
 from .mesh import box_faces
 
@@ -63,14 +63,15 @@ class Consistency:
                           for v in self.views}}
 
 
-def _hull_image(vm, cam: Camera, step: int) -> np.ndarray:
-    """The projection of a voxel model's occupied voxels into ``cam`` (every ``step``-th
-    pixel centre), as a bool image."""
+def _hull_image(vm, cam: Camera, step: int, level: int | None = None) -> np.ndarray:
+    """The projection of a voxel model's occupied voxels (at ``level``, default its own)
+    into ``cam`` (every ``step``-th pixel centre), as a bool image."""
     h, w = -(-cam.height // step), -(-cam.width // step)
-    occ = vm.occupancy()
+    level = vm.level if level is None else level
+    occ = vm.occupancy(level)
     if not occ.any():
         return np.zeros((h, w), bool)
-    verts, faces = box_faces(occ, np.asarray(vm.origin, np.float64), vm.voxel_size)
+    verts, faces = box_faces(occ, np.asarray(vm.origin, np.float64), vm.size / 2 ** level)
     uv, z = project_numpy(cam, verts)
     if np.any(z <= 1.0):
         return np.ones((h, w), bool)  # a camera inside the hull sees it everywhere
@@ -88,13 +89,19 @@ def view_consistency(masks, cameras: Sequence[Camera], *, level: int = 6, center
 
     ``full``: the voxel model of all the views, carved at ``level`` or finer in the same
     workspace (a fit's own carve), whose count at ``level`` is read instead of carving
-    them again (:meth:`VoxelModel.n_occupied_at`: the same count)."""
+    them again (:meth:`VoxelModel.n_occupied_at`: the same count). Each view is then left
+    out by carving every view with its mask made all hand (which carves nothing away:
+    the others' hull) through ``full``'s own compiled program, read at ``level``
+    (:func:`jaxhand.carve.api.carve_complete_to`): the same reports, and no program of
+    the others' shapes to compile; where that overflows before ``level``, the others are
+    carved alone as without ``full``."""
     masks = np.asarray(masks)
     n = len(cameras)
     if masks.ndim != 3 or len(masks) != n:
         raise CarveError(f"view_consistency: masks must be (N, H, W) for the {n} cameras, got {masks.shape}")
     if n < 3:
         return Consistency(tuple(ViewReport(c.name, 1.0, 0.0) for c in cameras))
+    program = None
     if full is None:
         full = carve_with_room(masks, cameras, level=level, center=center, size=size, allow_empty=True).n_occupied
     else:
@@ -103,19 +110,32 @@ def view_consistency(masks, cameras: Sequence[Camera], *, level: int = 6, center
             raise CarveError(f"view_consistency: full= must be carved at level >= {level} in the same workspace "
                              f"(origin {np.round(origin, 3).tolist()}, size {edge:g} mm); got level {full.level}, "
                              f"origin {np.round(np.asarray(full.origin), 3).tolist()}, size {full.size:g} mm")
+        program = full  # its level and capacity: the fit's compiled carve
         full = full.n_occupied_at(level)
 
-    def left_out(v):
+    def others_hull(v):
+        """The hull of every view but ``v`` (a voxel model to read at ``level``)."""
+        if program is not None:
+            one = np.array(masks, copy=True)
+            one[v] = 1  # all hand: the view carves nothing away
+            try:
+                return carve_complete_to(one, cameras, level, level=program.level, center=center, size=size,
+                                         capacity=program.capacity)
+            except OctreeOverflowError:
+                pass
         keep = [u for u in range(n) if u != v]
         # The hull of fewer views can hold far more GRAY octants than the default capacity's
         # hand (front and oblique of a 3-view rig): carved again with more room.
-        vm = carve_with_room(masks[keep], [cameras[u] for u in keep], level=level, center=center, size=size,
-                             allow_empty=True)
+        return carve_with_room(masks[keep], [cameras[u] for u in keep], level=level, center=center, size=size,
+                               allow_empty=True)
+
+    def left_out(v):
+        vm = others_hull(v)
         m = masks[v][::step, ::step] > 0
-        hull = _hull_image(vm, cameras[v], step)[: m.shape[0], : m.shape[1]]
+        hull = _hull_image(vm, cameras[v], step, level)[: m.shape[0], : m.shape[1]]
         nm = max(int(np.count_nonzero(m)), 1)
         explained = float(np.count_nonzero(m & hull)) / nm
-        others = max(vm.n_occupied, 1)
+        others = max(vm.n_occupied_at(level), 1)
         return ViewReport(cameras[v].name, explained, float(max(0.0, 1.0 - full / others)))
 
     # The views side by side on the CPU's threads (each report is what it is alone).

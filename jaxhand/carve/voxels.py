@@ -200,16 +200,21 @@ class VoxelModel(eqx.Module):
         keep = col != UNUSED
         return coords[keep], col[keep]
 
-    def occupancy(self) -> np.ndarray:
+    def occupancy(self, level: int | None = None) -> np.ndarray:
         """Dense finest-level occupancy (BLACK u GRAY), ``bool (2**L, 2**L, 2**L)`` indexed
-        ``[i, j, k]`` along world x, y, z from the workspace's minimum corner."""
+        ``[i, j, k]`` along world x, y, z from the workspace's minimum corner. ``level``:
+        that of this model carved only to ``level`` instead (``2**level`` a side; the
+        octree's levels up to it are that carve's, as in :meth:`n_occupied_at`)."""
         self._single("occupancy()")
+        level = self.level if level is None else int(level)
+        if not 0 <= level <= self.level:
+            raise CarveError(f"occupancy(level={level}): level must be in 0..{self.level}")
         parents, colours = jax.device_get((self.parents, self.colours))  # one transfer, not one per level
-        occ = np.zeros((1, 1, 1), bool)
-        for lv in range(1, self.level + 1):
+        occ = np.ones((1, 1, 1), bool) if level == 0 else np.zeros((1, 1, 1), bool)
+        for lv in range(1, level + 1):
             occ = occ.repeat(2, 0).repeat(2, 1).repeat(2, 2)
             col = np.asarray(colours[lv - 1])  # (8, P)
-            sel = (col == BLACK) | ((col == GRAY) if lv == self.level else False)
+            sel = (col == BLACK) | ((col == GRAY) if lv == level else False)
             child, par = np.nonzero(sel)
             c = 2 * unpack_codes(np.asarray(parents[lv - 1])[par]) + CHILD_BITS[child]
             occ[c[:, 0], c[:, 1], c[:, 2]] = True
