@@ -307,8 +307,8 @@ def test_a_good_located_fit_with_a_finger_curled_is_rechecked(cams):
 def test_a_curled_finger_fitted_straight_is_fitted_again_curled(cams, monkeypatch):
     """``victory`` (index and middle straight, ring and little curled) fitted with the ring
     finger straight, laid beside the middle one, as its located fit and restarts end
-    (docs/foreign_hands.md; stood in for here: every start is that pose): the frame is not
-    good, so (``InitSettings.curl``, on by default) the fit is also started with each
+    (docs/foreign_hands.md; stood in for here: every start is that pose): the frame is
+    doubtful, so (``InitSettings.curl``, on by default) the fit is also started with each
     straight finger curled (``curled_starts``), which recovers the ring finger. Without
     them it stays wrong and flagged."""
     import dataclasses
@@ -327,7 +327,7 @@ def test_a_curled_finger_fitted_straight_is_fitted_again_curled(cams, monkeypatc
     fs = FitSettings(side="right")
     off = dataclasses.replace(fs, init=dataclasses.replace(fs.init, curl=False))
     res0, _ = fit_frame(masks, cams, None, off, model=hand)
-    assert _tip_error(res0, true_tips)[3] > 30.0 and res0.quality.flag != "good"
+    assert _tip_error(res0, true_tips)[3] > 30.0 and res0.quality.flag == "doubtful"
     res, _ = fit_frame(masks, cams, None, fs, model=hand)
     e = _tip_error(res, true_tips)
     assert res.quality.flag == "good" and e[3] < 5.0 and e.max() < 6.0, e

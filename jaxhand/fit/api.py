@@ -284,9 +284,10 @@ def _restarted(best: FitResult, hands, field, cov, masks, cameras, settings: Fit
         if starts:
             again = _fit_starts(starts, field, cov, masks, cameras, settings, times, cons, pool)
             best = again if _better(again, best) else best
-    if shift_mm is None and settings.init.curl and best.quality.flag != "good":
-        # Still not good: the fit with each straight finger curled in turn (a curled finger
-        # laid straight beside its neighbour, whose silhouette hides it).
+    if shift_mm is None and settings.init.curl and best.quality.flag == "doubtful":
+        # Still doubtful: the fit with each straight finger curled in turn (a curled finger
+        # laid straight beside its neighbour, whose silhouette hides it). Not a failed one:
+        # its hand is wrong as a whole, which no finger's curl mends.
         starts = [(hand, p) for p in curled_starts(best.pose, hand.upper)]
         if starts:
             again = _fit_starts(starts, field, cov, masks, cameras, settings, times, cons, pool)

@@ -172,9 +172,10 @@ class InitSettings:
     place: docs/foreign_hands.md); ``recheck``: a located fit that is ``good`` is fitted
     once more from a flat hand at its own wrist, and the better of the two kept (a good
     IoU can hide one finger curled where the masks show it straight); ``curl``: a located
-    fit still not ``good`` after its restarts is fitted again with each straight finger
+    fit still ``doubtful`` after its restarts is fitted again with each straight finger
     curled in turn (:func:`jaxhand.fit.init.curled_starts`; a curled finger can be fitted
-    straight, laid beside its neighbour), and the better kept."""
+    straight, laid beside its neighbour), and the better kept (not a ``failed`` one, whose
+    hand is wrong as a whole)."""
 
     level: int = 6
     turns: int = 4
