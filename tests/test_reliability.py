@@ -128,17 +128,19 @@ def test_a_shifted_view_is_named_before_the_fit(cams, pinch):
     assert side.explained < 0.6 and all(v.explained > 0.6 for v in c.views if v.camera in ("front", "oblique"))
     assert "side" in c.to_dict()["disagreeing"]
     # the count of every view's hull read from the fit's own level-7 carve, and each view
-    # left out through the fit's own program (that view's mask all hand), read at level 6:
-    # the same report as carving the other views alone at level 6
+    # left out through the fit's own program (that view's mask all hand over the
+    # workspace's rectangle), read at level 6: the same report as carving the other views
+    # alone at level 6; also in a workspace smaller than the views (300 mm), where hand
+    # pixels outside its rectangle would be refused
     consistency = importlib.import_module("jaxhand.carve.consistency")
-    for m in (pinch, shifted):
-        vm7 = carve(m, cams, level=7, allow_empty=True)
-        assert vm7.n_occupied_at(6) == carve(m, cams, level=6, allow_empty=True).n_occupied
+    for m, size in ((pinch, 512.0), (shifted, 512.0), (pinch, 300.0)):
+        vm7 = carve(m, cams, level=7, allow_empty=True, size=size)
+        assert vm7.n_occupied_at(6) == carve(m, cams, level=6, allow_empty=True, size=size).n_occupied
         assert vm7.n_occupied_at(7) == vm7.n_occupied
-        alone = view_consistency(m, cams)
+        alone = view_consistency(m, cams, size=size)
         with pytest.MonkeyPatch.context() as mp:
             mp.setattr(consistency, "carve_with_room", None)  # nothing carved alone
-            assert view_consistency(m, cams, full=vm7) == alone
+            assert view_consistency(m, cams, full=vm7, size=size) == alone
     with pytest.raises(CarveError, match="same workspace"):
         view_consistency(pinch, cams, full=carve(pinch, cams, level=7, center=np.add(WORKSPACE_CENTER, (5.0, 0, 0))))
 

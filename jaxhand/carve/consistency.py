@@ -29,11 +29,12 @@ from typing import Sequence
 import numpy as np
 
 from ..camera import WORKSPACE_CENTER, WORKSPACE_SIZE_MM, Camera, project_numpy
-from ..errors import CarveError, OctreeOverflowError
+from ..errors import CarveError
 from ..parallel import thread_map
 from ..render import rasterize
 from .api import carve_complete_to, carve_with_room
 from .checks import workspace_bounds
+from .rig import rig_setup, stacked_rig
 from .mesh import box_faces
 
 __all__ = ["ViewReport", "Consistency", "view_consistency"]
@@ -113,15 +114,24 @@ def view_consistency(masks, cameras: Sequence[Camera], *, level: int = 6, center
         program = full  # its level and capacity: the fit's compiled carve
         full = full.n_occupied_at(level)
 
+    if program is not None:
+        origin, edge = workspace_bounds(center, size)
+        rects = rig_setup(stacked_rig(cameras), origin, edge, 1.0, program.level, masks.shape[1],
+                          masks.shape[2]).rects
+
     def others_hull(v):
         """The hull of every view but ``v`` (a voxel model to read at ``level``)."""
         if program is not None:
+            # View v all hand over the workspace's rectangle (every octant's lies in it; hand
+            # pixels outside it would be an error): it carves nothing away.
             one = np.array(masks, copy=True)
-            one[v] = 1  # all hand: the view carves nothing away
+            one[v] = 0
+            x0, x1, y0, y1 = (int(r[v]) for r in rects[:4])
+            one[v, y0:y1, x0:x1] = 1
             try:
                 return carve_complete_to(one, cameras, level, level=program.level, center=center, size=size,
                                          capacity=program.capacity)
-            except OctreeOverflowError:
+            except CarveError:  # an overflow before ``level`` (or any refusal): the others alone
                 pass
         keep = [u for u in range(n) if u != v]
         # The hull of fewer views can hold far more GRAY octants than the default capacity's
