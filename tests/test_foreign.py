@@ -304,6 +304,20 @@ def test_a_good_located_fit_with_a_finger_curled_is_rechecked(cams):
     assert res.quality.flag == "good" and e.max() < 5.0 and e.mean() < 2.0, e
 
 
+def _with_finger(cams, pose_name, finger, flexion):
+    """The default hand's ``pose_name`` seen by ``cams``, and that pose with ``finger``'s
+    three flexions set to ``flexion(pose, "mp_flex" | "pip_flex" | "dip_flex")``: ``(hand,
+    pose, masks, true fingertips, the changed pose)``."""
+    hand = default_hand()
+    p = named_pose(pose_name)
+    masks = render_silhouettes(hand, p, cams)
+    true_tips = np.asarray(fingertips(hand, jnp.asarray(p)))
+    bad = np.array(p, np.float32)
+    for j in ("mp_flex", "pip_flex", "dip_flex"):
+        bad[DOF_INDEX[f"{finger}_{j}"]] = flexion(p, j)
+    return hand, p, masks, true_tips, bad
+
+
 def test_a_curled_finger_fitted_straight_is_fitted_again_curled(cams, monkeypatch):
     """``victory`` (index and middle straight, ring and little curled) fitted with the ring
     finger straight, laid beside the middle one, as its located fit and restarts end
@@ -314,13 +328,7 @@ def test_a_curled_finger_fitted_straight_is_fitted_again_curled(cams, monkeypatc
     import dataclasses
     import jaxhand.fit.api as api
     from jaxhand.fit.init import curled_starts
-    hand = default_hand()
-    p = named_pose("victory")
-    masks = render_silhouettes(hand, p, cams)
-    true_tips = np.asarray(fingertips(hand, jnp.asarray(p)))
-    bad = np.array(p, np.float32)
-    for j in ("mp_flex", "pip_flex", "dip_flex"):
-        bad[DOF_INDEX[f"ring_{j}"]] = 0.0
+    hand, p, masks, true_tips, bad = _with_finger(cams, "victory", "ring", lambda p, j: 0.0)
     assert len(curled_starts(bad, hand.upper)) == 3 and len(curled_starts(p, hand.upper)) == 2
     monkeypatch.setattr(api, "_located", lambda masks, cameras, settings, hands, times: [(hands[0], bad)])
     monkeypatch.setattr(api, "restart_starts", lambda pose, shift: bad[None])
@@ -367,13 +375,8 @@ def test_a_finger_left_out_is_fitted_again_straightened(cams, monkeypatch):
     import jaxhand.fit.api as api
     from jaxhand.fit.init import straightened_starts
     from jaxhand.fit.quality import deep_views
-    hand = default_hand()
-    p = named_pose("point")
-    masks = render_silhouettes(hand, p, cams)
-    true_tips = np.asarray(fingertips(hand, jnp.asarray(p)))
-    bad = np.array(p, np.float32)
-    for j in ("mp_flex", "pip_flex", "dip_flex"):
-        bad[DOF_INDEX[f"index_{j}"]] = bad[DOF_INDEX[f"middle_{j}"]]
+    hand, p, masks, true_tips, bad = _with_finger(cams, "point", "index",
+                                                  lambda p, j: p[DOF_INDEX[f"middle_{j}"]])
     assert len(straightened_starts(bad)) == 4 and len(straightened_starts(p)) == 3
     monkeypatch.setattr(api, "_located", lambda masks, cameras, settings, hands, times: [(hands[0], bad)])
     monkeypatch.setattr(api, "restart_starts", lambda pose, shift: bad[None])
