@@ -64,11 +64,11 @@ class Consistency:
                           for v in self.views}}
 
 
-def _hull_image(vm, cam: Camera, step: int, level: int | None = None) -> np.ndarray:
-    """The projection of a voxel model's occupied voxels (at ``level``, default its own)
-    into ``cam`` (every ``step``-th pixel centre), as a bool image."""
+def _hull_image(vm, cam: Camera, step: int, level: int) -> np.ndarray:
+    """The projection of a voxel model's occupied voxels at ``level`` (its own or coarser:
+    :meth:`VoxelModel.occupancy`) into ``cam`` (every ``step``-th pixel centre), as a bool
+    image."""
     h, w = -(-cam.height // step), -(-cam.width // step)
-    level = vm.level if level is None else level
     occ = vm.occupancy(level)
     if not occ.any():
         return np.zeros((h, w), bool)
@@ -102,7 +102,7 @@ def view_consistency(masks, cameras: Sequence[Camera], *, level: int = 6, center
         raise CarveError(f"view_consistency: masks must be (N, H, W) for the {n} cameras, got {masks.shape}")
     if n < 3:
         return Consistency(tuple(ViewReport(c.name, 1.0, 0.0) for c in cameras))
-    program = None
+    program = rects = None
     if full is None:
         full = carve_with_room(masks, cameras, level=level, center=center, size=size, allow_empty=True).n_occupied
     else:
@@ -112,12 +112,9 @@ def view_consistency(masks, cameras: Sequence[Camera], *, level: int = 6, center
                              f"(origin {np.round(origin, 3).tolist()}, size {edge:g} mm); got level {full.level}, "
                              f"origin {np.round(np.asarray(full.origin), 3).tolist()}, size {full.size:g} mm")
         program = full  # its level and capacity: the fit's compiled carve
-        full = full.n_occupied_at(level)
-
-    if program is not None:
-        origin, edge = workspace_bounds(center, size)
         rects = rig_setup(stacked_rig(cameras), origin, edge, 1.0, program.level, masks.shape[1],
-                          masks.shape[2]).rects
+                          masks.shape[2]).rects  # the workspace's rectangle per view
+        full = full.n_occupied_at(level)
 
     def others_hull(v):
         """The hull of every view but ``v`` (a voxel model to read at ``level``)."""

@@ -273,25 +273,24 @@ def _restarted(best: FitResult, hands, field, cov, masks, cameras, settings: Fit
     best (:func:`_better`). ``shift_mm``: the restarts' shift instead of the settings' (0:
     the flat hand alone, the recheck of a good fit); ``pool`` collects every fit."""
     hand = _hand_of(hands, best)
+
+    def better_from(best, poses):  # the better of ``best`` and the fits from ``poses`` (K, 31)
+        if not len(poses):
+            return best
+        again = _fit_starts([(hand, p) for p in poses], field, cov, masks, cameras, settings, times, cons, pool)
+        return again if _better(again, best) else best
+
     shift = settings.init.restart_shift_mm if shift_mm is None else shift_mm
-    starts = [(hand, p) for p in restart_starts(best.pose, shift)]
-    again = _fit_starts(starts, field, cov, masks, cameras, settings, times, cons, pool)
-    best = again if _better(again, best) else best
+    best = better_from(best, restart_starts(best.pose, shift))
     if deep_views(best.quality.views, settings.quality):
         # Part of a finger's silhouette is left out in several views: the fit with each
         # curled finger straightened in turn (a straight finger among curled ones).
-        starts = [(hand, p) for p in straightened_starts(best.pose)]
-        if starts:
-            again = _fit_starts(starts, field, cov, masks, cameras, settings, times, cons, pool)
-            best = again if _better(again, best) else best
+        best = better_from(best, straightened_starts(best.pose))
     if shift_mm is None and settings.init.curl and best.quality.flag == "doubtful":
         # Still doubtful: the fit with each straight finger curled in turn (a curled finger
         # laid straight beside its neighbour, whose silhouette hides it). Not a failed one:
         # its hand is wrong as a whole, which no finger's curl mends.
-        starts = [(hand, p) for p in curled_starts(best.pose, hand.upper)]
-        if starts:
-            again = _fit_starts(starts, field, cov, masks, cameras, settings, times, cons, pool)
-            best = again if _better(again, best) else best
+        best = better_from(best, curled_starts(best.pose, hand.upper))
     return best
 
 

@@ -41,9 +41,8 @@ from .pose import WRIST_R, WRIST_T
 from .quality import Quality, assess
 from .settings import FitSettings, LMSettings
 
-__all__ = ["pca_hypotheses", "start_hypotheses", "restart_starts", "straightened_starts", "curled_starts", "refine_starts", "Located",
-           "locate",
-           "init_from_voxels"]
+__all__ = ["pca_hypotheses", "start_hypotheses", "restart_starts", "straightened_starts", "curled_starts",
+           "refine_starts", "Located", "locate", "init_from_voxels"]
 
 #: Centre of the flat hand's volume in the hand frame (mm), for placing the wrist.
 _HAND_CENTROID = np.array([85.0, 8.0, -4.0])
@@ -127,6 +126,21 @@ def restart_starts(pose, shift_mm: float) -> np.ndarray:
 STRAIGHTEN_MIN_DEG = 30.0
 
 
+def _each_finger(pose, curled: bool, min_deg: float, flexions) -> np.ndarray:
+    """``pose`` (float32) with one finger at a time whose MP + PIP + DIP flexion is at least
+    ``min_deg`` (``curled``) or below it (not ``curled``) given the flexions
+    ``flexions(indices)``, the rest kept (K, 31), K = 0-4."""
+    pose = np.asarray(pose, np.float32)
+    out = []
+    for f in FINGERS:
+        flex = [DOF_INDEX[f"{f}_{j}_flex"] for j in ("mp", "pip", "dip")]
+        if (math.degrees(float(pose[flex].sum())) >= min_deg) == curled:
+            p = pose.copy()
+            p[flex] = flexions(flex)
+            out.append(p)
+    return np.stack(out) if out else np.zeros((0, N_DOF), np.float32)
+
+
 def straightened_starts(pose, min_deg: float = STRAIGHTEN_MIN_DEG) -> np.ndarray:
     """Restarts of a fit that leaves a finger's silhouette unexplained: ``pose`` with one
     curled finger (MP + PIP + DIP flexion at least ``min_deg``) at a time straightened
@@ -134,16 +148,7 @@ def straightened_starts(pose, min_deg: float = STRAIGHTEN_MIN_DEG) -> np.ndarray
     finger among curled ones can be fitted curled into the palm, and the search from a
     flat hand curls it again with its neighbours; from the fit with that finger straight
     it stays (docs/foreign_hands.md)."""
-    pose = np.asarray(pose, np.float32)
-    out = []
-    for f in FINGERS:
-        flex = [DOF_INDEX[f"{f}_{j}_flex"] for j in ("mp", "pip", "dip")]
-        if math.degrees(float(pose[flex].sum())) >= min_deg:
-            p = pose.copy()
-            p[flex] = 0.0
-            out.append(p)
-    return np.stack(out) if out else np.zeros((0, N_DOF), np.float32)
-
+    return _each_finger(pose, True, min_deg, lambda flex: 0.0)
 
 
 #: The curl of a straight finger's restart (:func:`curled_starts`): this fraction of each
@@ -159,16 +164,9 @@ def curled_starts(pose, upper, min_deg: float = STRAIGHTEN_MIN_DEG, fraction: fl
     neighbour where the silhouettes of the two overlap, and the search from a flat hand
     straightens it again; from the fit with that finger curled it curls into its place
     (docs/foreign_hands.md)."""
-    pose = np.asarray(pose, np.float32)
     upper = np.asarray(upper, np.float32)
-    out = []
-    for f in FINGERS:
-        flex = [DOF_INDEX[f"{f}_{j}_flex"] for j in ("mp", "pip", "dip")]
-        if math.degrees(float(pose[flex].sum())) < min_deg:
-            p = pose.copy()
-            p[flex] = fraction * upper[flex]
-            out.append(p)
-    return np.stack(out) if out else np.zeros((0, N_DOF), np.float32)
+    return _each_finger(pose, False, min_deg, lambda flex: fraction * upper[flex])
+
 
 @top_level_jit(static_argnames=("settings",))
 def refine_starts(model, field, starts, cover, settings: LMSettings):
