@@ -73,8 +73,8 @@ def _tips(model, res) -> np.ndarray:
 
 
 def _true_tips(cap, frame) -> np.ndarray:
-    t = cap.truth_for(frame)["fingertips_mm"]
-    return np.array([t[n] for n in TIP_NAMES], np.float64)
+    t = cap.truth_fingertips(frame)
+    return np.stack([t[n] for n in TIP_NAMES])
 
 
 def calibrate(cap, settings: FitSettings):

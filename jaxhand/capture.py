@@ -39,7 +39,7 @@ from .files import (check_keys, finite_number, finite_vector, image_header, list
                     read_image, read_json, replace_folder_atomic, to_jsonable, write_image_atomic,
                     write_json_atomic)
 from .silhouette import SilhouetteConfig, binary_mask, extract_masks, validate_mask
-from .truth import POSE_UNITS, TRUTH_FRAME_KEYS, parse_truth, pose_from_dict
+from .truth import FINGERTIP_NAMES, POSE_UNITS, TRUTH_FRAME_KEYS, parse_truth, pose_from_dict
 
 __all__ = ["Capture", "read_capture", "write_capture", "read_cameras", "parse_cameras_doc", "BACKGROUND_DIR"]
 
@@ -243,6 +243,17 @@ class Capture:
             return None
         return pose_from_dict(entry["pose"], names, angles=entry["pose_units"]["angles"],
                               where=f"{self.path / 'truth.json'}: pose of frame {frame!r}")
+
+    def truth_fingertips(self, frame: str) -> dict[str, np.ndarray] | None:
+        """The measured fingertips of ``frame`` (mm, world), ``{finger: (3,) float64}`` for
+        the fingers the truth gives (in ``TIP_NAMES`` order), or None when it gives none: the
+        hand's own fingertips, which a hand that is not jaxhand's mesh does not put where
+        the model drawn at the true pose does."""
+        entry = self.truth_for(frame)
+        if entry is None or "fingertips_mm" not in entry:
+            return None
+        tips = entry["fingertips_mm"]
+        return {n: np.asarray(tips[n], np.float64) for n in FINGERTIP_NAMES if n in tips} or None
 
 
 def _camera_folders(root: Path, cameras) -> dict[str, dict[str, Path]]:

@@ -213,6 +213,30 @@ def test_cli_default_scene_writes_results(tmp_path):
     assert len(doc["trace"]["mean_error_deg"]) == doc["iterations"] + 1
 
 
+def test_result_errors_use_the_truths_own_fingertips(hand):
+    """A result's fingertip error is against the fingertips the truth gives (a hand that is
+    not jaxhand's mesh: here the model's fingertips moved), per finger for the fingers it
+    names; with a pose only, against that pose drawn by the model; with fingertips only,
+    no angle errors and no crash."""
+    from types import SimpleNamespace
+    from jaxhand.fit.__main__ import _Truth, _errors, _tips_and_joints
+    from jaxhand.hand import TIP_NAMES
+    p = named_pose("pinch")
+    tips = np.asarray(_tips_and_joints(hand, jnp.asarray(p))[0], np.float64)
+    res = SimpleNamespace(pose=p, trace_pose=np.stack([base_pose(), p]))
+    moved = {n: tips[i] + [0.0, 3.0 * (i + 1), 4.0 * (i + 1)] for i, n in enumerate(TIP_NAMES) if n != "ring"}
+    e = _errors(hand, res, _Truth(p, moved), tips, 1)
+    assert e["fingertips_against"] == "truth fingertips" and set(e["per_tip_mm"]) == set(moved)
+    want = {n: 5.0 * (TIP_NAMES.index(n) + 1) for n in moved}
+    assert all(abs(e["per_tip_mm"][n] - want[n]) < 1e-3 for n in moved)
+    assert abs(e["fingertips_mm"] - np.mean(list(want.values()))) < 1e-3 and e["mean_deg"] < 1e-4
+    assert len(e["trace_deg"]) == 2 and e["trace_deg"][-1] < 1e-4
+    drawn = _errors(hand, res, _Truth(p), tips, 1)
+    assert drawn["fingertips_against"] == "truth pose, drawn" and drawn["fingertips_mm"] < 1e-3
+    only = _errors(hand, res, _Truth(None, moved), tips, 1)
+    assert "mean_deg" not in only and abs(only["fingertips_mm"] - e["fingertips_mm"]) < 1e-6
+
+
 def test_cli_capture_and_errors(tmp_path, capsys):
     from jaxhand.fit.__main__ import main
     from jaxhand.sim import simulate_capture

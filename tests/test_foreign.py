@@ -183,6 +183,9 @@ def test_side_left_fits_a_left_hand(cams, tmp_path):
     tips = np.array([doc["fingertips_mm"][n] for n in ("thumb", "index", "middle", "ring", "little")])
     truth = np.asarray(fingertips(left, jnp.asarray(p)))
     assert np.linalg.norm(tips - truth, axis=1).mean() < 4.0
+    # The error the result reports is against the truth's own fingertips.
+    assert doc["errors"]["fingertips_against"] == "truth fingertips"
+    assert abs(doc["errors"]["fingertips_mm"] - np.linalg.norm(tips - truth, axis=1).mean()) < 0.01
 
 
 def test_a_flipped_start_is_recovered_or_flagged(cams):

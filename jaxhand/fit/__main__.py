@@ -149,9 +149,17 @@ def _check_flags(args):
     writable_folder(args.out, "--out")
 
 
+class _Truth(NamedTuple):
+    """What a frame's truth gives: ``pose`` (31,) radians / mm or None, and ``tips``
+    ``{finger: (3,)}`` mm, the hand's own measured fingertips, or None."""
+
+    pose: object
+    tips: dict | None = None
+
+
 class _Job(NamedTuple):
     """What a run works on: the hand, the cameras, the frame names, ``load(frame) ->
-    (masks, truth or None, silhouettes ms)``, the start pose (``None``: per frame), the
+    (masks, _Truth or None, silhouettes ms)``, the start pose (``None``: per frame), the
     settings, the output folder and whether the hand base is known (the wrist frozen)."""
 
     model: object
@@ -232,7 +240,10 @@ def _capture_source(args, model, fs):
     def load(fr):
         t0 = time.perf_counter()
         m = cap.masks(fr)
-        t = cap.truth_pose(fr) if cap.truth is not None else None
+        t = None
+        if cap.truth is not None:
+            pose, tips = cap.truth_pose(fr), cap.truth_fingertips(fr)
+            t = _Truth(pose, tips) if pose is not None or tips is not None else None
         return m, t, (time.perf_counter() - t0) * 1000.0
 
     known_base = args.init is not None and not args.free_wrist
@@ -249,7 +260,7 @@ def _scene_source(args, cfg):
     def load(fr):
         t0 = time.perf_counter()
         m = render_silhouettes(model, truth, cams)
-        return m, truth, (time.perf_counter() - t0) * 1000.0
+        return m, _Truth(truth), (time.perf_counter() - t0) * 1000.0
 
     source = f"built-in scene (pose {cfg.scene_pose}, rig {cfg.scene_rig})"
     return model, cams, ["default"], load, not args.free_wrist, source
@@ -359,7 +370,7 @@ def _run_track(args, job: _Job) -> int:
         doc["reinitialised"] = f.reinitialised
         doc["lost_reason"] = f.reason
         doc["calibrated_on"] = list(f.calibrated_on)
-        if "errors" in doc:
+        if "mean_deg" in doc.get("errors", {}):
             errs.append(doc["errors"]["mean_deg"])
         write_json_atomic(job.out / f"{f.name}.json", doc)
     if not args.quiet:
@@ -419,8 +430,8 @@ def _run_calibrate(args, job: _Job) -> int:
         for line in describe(res):
             print("  " + line)
         for fr, t, p in zip(job.frames, truths, res.poses):
-            if t is not None:
-                e = pose_errors(p, t)
+            if t is not None and t.pose is not None:
+                e = pose_errors(p, t.pose)
                 print(f"  {fr}: pose error mean {float(e['mean_deg']):.2f} deg, max {float(e['max_deg']):.2f} deg")
         print(f"wrote {path} (fit with it: --hand {path})")
     return 0
@@ -452,17 +463,38 @@ def _result_doc(model, res, truth, frame, fs) -> dict:
                   "inside_rate": np.asarray(res.trace_inside)[: it + 1].round(5).tolist()},
     }
     if truth is not None:
+        doc["errors"] = _errors(model, res, truth, tips, it)
+        if "trace_deg" in doc["errors"]:
+            doc["trace"]["mean_error_deg"] = doc["errors"].pop("trace_deg")
+    return doc
+
+
+def _errors(model, res, truth: _Truth, tips, it: int) -> dict:
+    """The result's errors against the frame's truth: the finger angles (where it gives a
+    pose) and the fingertips, against the truth's measured fingertips where it gives them
+    (the hand's own: a hand that is not jaxhand's mesh puts them elsewhere than the model
+    drawn at its pose), else against the true pose drawn by the fitted model."""
+    out = {}
+    if truth.pose is not None:
         # Angles only for the trace, and the truth's fingertips from the program that gave
         # the fit's: no program whose shape follows the iteration count (each new count was
         # a compile of its own, ~0.3 s, on every run).
-        e = pose_errors(np.asarray(res.trace_pose)[: it + 1], truth)
-        ef = pose_errors(pose, truth)
-        true_tips = np.asarray(_tips_and_joints(model, f32(truth))[0], np.float64)
-        doc["errors"] = {"mean_deg": float(ef["mean_deg"]), "max_deg": float(ef["max_deg"]),
-                         "fingertips_mm": float(np.linalg.norm(tips - true_tips, axis=-1).mean()),
-                         "per_dof_deg": {DOF_NAMES[i]: float(v) for i, v in zip(FINGER_DOFS, ef["per_dof_deg"])}}
-        doc["trace"]["mean_error_deg"] = np.asarray(e["mean_deg"]).round(4).tolist()
-    return doc
+        ef = pose_errors(np.asarray(res.pose, np.float64), truth.pose)
+        out.update(mean_deg=float(ef["mean_deg"]), max_deg=float(ef["max_deg"]))
+        out["per_dof_deg"] = {DOF_NAMES[i]: float(v) for i, v in zip(FINGER_DOFS, ef["per_dof_deg"])}
+        out["trace_deg"] = np.asarray(pose_errors(np.asarray(res.trace_pose)[: it + 1], truth.pose)["mean_deg"]
+                                      ).round(4).tolist()
+    if truth.tips:
+        names = [n for n in TIP_NAMES if n in truth.tips]
+        true_tips, ref = np.stack([truth.tips[n] for n in names]), "truth fingertips"
+        tips = tips[[TIP_NAMES.index(n) for n in names]]
+    else:
+        names = list(TIP_NAMES)
+        true_tips, ref = np.asarray(_tips_and_joints(model, f32(truth.pose))[0], np.float64), "truth pose, drawn"
+    e = np.linalg.norm(tips - true_tips, axis=-1)
+    out.update(fingertips_mm=float(e.mean()), fingertips_max_mm=float(e.max()),
+               per_tip_mm={n: round(float(v), 3) for n, v in zip(names, e)}, fingertips_against=ref)
+    return out
 
 
 def _print_row(d):
@@ -481,7 +513,9 @@ def _print_row(d):
         s += f"\n      views left out of the fit: {d['views']['dropped']}"
     if "errors" in d:
         e = d["errors"]
-        s += f"\n      error mean {e['mean_deg']:.2f} deg, max {e['max_deg']:.2f} deg, fingertips {e['fingertips_mm']:.2f} mm"
+        angles = f"error mean {e['mean_deg']:.2f} deg, max {e['max_deg']:.2f} deg, " if "mean_deg" in e else "error: "
+        against = " (against the truth's fingertips)" if e["fingertips_against"] == "truth fingertips" else ""
+        s += f"\n      {angles}fingertips {e['fingertips_mm']:.2f} mm{against}"
     print(s)
 
 
