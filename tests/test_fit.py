@@ -219,21 +219,21 @@ def test_result_errors_use_the_truths_own_fingertips(hand):
     names; with a pose only, against that pose drawn by the model; with fingertips only,
     no angle errors and no crash."""
     from types import SimpleNamespace
-    from jaxhand.fit.__main__ import _Truth, _errors, _tips_and_joints
+    from jaxhand.fit.report import Truth, errors, tips_and_joints
     from jaxhand.hand import TIP_NAMES
     p = named_pose("pinch")
-    tips = np.asarray(_tips_and_joints(hand, jnp.asarray(p))[0], np.float64)
+    tips = np.asarray(tips_and_joints(hand, jnp.asarray(p))[0], np.float64)
     res = SimpleNamespace(pose=p, trace_pose=np.stack([base_pose(), p]))
     moved = {n: tips[i] + [0.0, 3.0 * (i + 1), 4.0 * (i + 1)] for i, n in enumerate(TIP_NAMES) if n != "ring"}
-    e = _errors(hand, res, _Truth(p, moved), tips, 1)
+    e = errors(hand, res, Truth(p, moved), tips, 1)
     assert e["fingertips_against"] == "truth fingertips" and set(e["per_tip_mm"]) == set(moved)
     want = {n: 5.0 * (TIP_NAMES.index(n) + 1) for n in moved}
     assert all(abs(e["per_tip_mm"][n] - want[n]) < 1e-3 for n in moved)
     assert abs(e["fingertips_mm"] - np.mean(list(want.values()))) < 1e-3 and e["mean_deg"] < 1e-4
     assert len(e["trace_deg"]) == 2 and e["trace_deg"][-1] < 1e-4
-    drawn = _errors(hand, res, _Truth(p), tips, 1)
+    drawn = errors(hand, res, Truth(p), tips, 1)
     assert drawn["fingertips_against"] == "truth pose, drawn" and drawn["fingertips_mm"] < 1e-3
-    only = _errors(hand, res, _Truth(None, moved), tips, 1)
+    only = errors(hand, res, Truth(None, moved), tips, 1)
     assert "mean_deg" not in only and abs(only["fingertips_mm"] - e["fingertips_mm"]) < 1e-6
 
 
