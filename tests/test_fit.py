@@ -213,7 +213,7 @@ def test_cli_default_scene_writes_results(tmp_path):
     assert len(doc["trace"]["mean_error_deg"]) == doc["iterations"] + 1
 
 
-def test_result_errors_use_the_truths_own_fingertips(hand):
+def test_result_errors_use_the_truths_own_fingertips(hand, capsys):
     """A result's fingertip error is against the fingertips the truth gives (a hand that is
     not jaxhand's mesh: here the model's fingertips moved), per finger for the fingers it
     names; with a pose only, against that pose drawn by the model; with fingertips only,
@@ -235,6 +235,18 @@ def test_result_errors_use_the_truths_own_fingertips(hand):
     assert drawn["fingertips_against"] == "truth pose, drawn" and drawn["fingertips_mm"] < 1e-3
     only = errors(hand, res, Truth(None, moved), tips, 1)
     assert "mean_deg" not in only and abs(only["fingertips_mm"] - e["fingertips_mm"]) < 1e-6
+    # The printed row names the reference and the farthest finger.
+    from jaxhand.fit.report import print_row
+    row = {"frame": "f", "method": "lm", "status": "converged", "iterations": 1, "side": "right",
+           "inside_rate": 1.0, "views": {"dropped": []},
+           "quality": {"flag": "good", "iou_mean": 0.9, "iou_min": 0.9, "ambiguity_mm": 0.0, "reasons": []},
+           "time_ms": {"carve": 1.0, "field": 1.0, "fit": 1.0, "total": 3.0}}
+    for err, words in ((e, ["largest: little 25.0 mm, against the truth's fingertips", "error mean"]),
+                       (only, ["error: fingertips", "largest: little"]), (drawn, ["error mean"])):
+        print_row({**row, "errors": err})
+        out = capsys.readouterr().out
+        assert all(w in out for w in words), out
+    assert "against" not in out
 
 
 def test_cli_capture_and_errors(tmp_path, capsys):

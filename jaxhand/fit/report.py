@@ -107,6 +107,8 @@ def print_row(d):
     if "errors" in d:
         e = d["errors"]
         angles = f"error mean {e['mean_deg']:.2f} deg, max {e['max_deg']:.2f} deg, " if "mean_deg" in e else "error: "
-        against = " (against the truth's fingertips)" if e["fingertips_against"] == "truth fingertips" else ""
-        s += f"\n      {angles}fingertips {e['fingertips_mm']:.2f} mm{against}"
+        worst = max(e["per_tip_mm"], key=e["per_tip_mm"].get)
+        against = ", against the truth's fingertips" if e["fingertips_against"] == "truth fingertips" else ""
+        s += (f"\n      {angles}fingertips {e['fingertips_mm']:.2f} mm (largest: {worst} "
+              f"{e['per_tip_mm'][worst]:.1f} mm{against})")
     print(s)
