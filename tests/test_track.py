@@ -116,6 +116,7 @@ def test_cli_track_writes_per_frame_json(seq, hand, cams4, tmp_path, capsys):
                "--out", str(tmp_path / "out")])
     printed = capsys.readouterr().out
     assert rc == 0 and "tracked 4 frames" in printed and "(re)initialisation" in printed
+    assert "errors over 4 frame(s): joints mean" in printed and "against the truth's fingertips" in printed
     for k, n in enumerate(names):
         doc = json.loads((tmp_path / "out" / f"{n}.json").read_text())
         assert doc["frame"] == n and doc["reinitialised"] == (k == 0)

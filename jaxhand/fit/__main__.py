@@ -37,7 +37,7 @@ from ..viz import save_overlay
 from .api import check_drop_views, fit_frame, hands_for
 from .init import locate
 from .quality import assess
-from .report import Truth as _Truth, print_row as _print_row, result_doc as _result_doc
+from .report import Truth as _Truth, error_summary, print_row as _print_row, result_doc as _result_doc
 from .result import pose_errors
 from .settings import MAX_CONTOUR_STRIDE, METHODS, OBJECTIVES, SEGMENT_MODES, SIDES, TrackSettings
 from .shape import ShapeSettings, calibrate_from_starts, describe, unknown_base_starts
@@ -314,6 +314,8 @@ def _run_frames(args, job: _Job) -> int:
                 _print_row(d)
     if not args.quiet:
         print(f"first frame with compilation: {compile_s:.1f} s (times above are after warm-up)")
+        if error_summary(rows):
+            print(error_summary(rows))
         print(f"wrote {len(rows)} result file(s) to {out}/")
         bad = [d["frame"] for d in rows if d["quality"]["flag"] != "good"]
         if bad:
@@ -349,7 +351,7 @@ def _run_track(args, job: _Job) -> int:
     if bar is not None:
         bar.close()
     shape = next((f.shape for f in results if f.shape is not None), None)
-    errs = []
+    docs = []
     for f in results:
         mdl = shape.model if f.calibrated_on else model  # the frames after the calibration: its hand
         # The quality report, after the run (its rendering is not part of the tracking rate).
@@ -359,8 +361,7 @@ def _run_track(args, job: _Job) -> int:
         doc["reinitialised"] = f.reinitialised
         doc["lost_reason"] = f.reason
         doc["calibrated_on"] = list(f.calibrated_on)
-        if "mean_deg" in doc.get("errors", {}):
-            errs.append(doc["errors"]["mean_deg"])
+        docs.append(doc)
         write_json_atomic(job.out / f"{f.name}.json", doc)
     if not args.quiet:
         n_re = sum(f.reinitialised for f in results)
@@ -369,8 +370,9 @@ def _run_track(args, job: _Job) -> int:
             rate = f"{fps:.1f} frames/s after the first two (which compile)"
         else:
             rate = "too few frames for a rate"
-        print(f"tracked {len(results)} frames: {rate}, {n_re} (re)initialisation(s)"
-              + (f", mean joint error {np.mean(errs):.2f} deg" if errs else ""))
+        print(f"tracked {len(results)} frames: {rate}, {n_re} (re)initialisation(s)")
+        if error_summary(docs):
+            print(error_summary(docs))
         print(f"wrote {len(results)} result file(s) to {job.out}/")
     if args.calibrate_shape:
         return _write_tracked_profile(args, job, shape, results)

@@ -16,7 +16,7 @@ from ..truth import pose_to_dict
 from .pose import FINGER_DOFS
 from .result import pose_errors
 
-__all__ = ["Truth", "tips_and_joints", "result_doc", "errors", "print_row"]
+__all__ = ["Truth", "tips_and_joints", "result_doc", "errors", "print_row", "error_summary"]
 
 
 class Truth(NamedTuple):
@@ -112,3 +112,25 @@ def print_row(d):
         s += (f"\n      {angles}fingertips {e['fingertips_mm']:.2f} mm (largest: {worst} "
               f"{e['per_tip_mm'][worst]:.1f} mm{against})")
     print(s)
+
+
+_AGAINST = {"truth fingertips": "the truth's fingertips", "truth pose, drawn": "the truth's pose drawn by the model"}
+
+
+def error_summary(docs) -> str | None:
+    """One line over the result documents that have errors: the mean joint error, the mean
+    fingertip error and the farthest fingertip (its frame and finger), and what the
+    fingertips were measured against; ``None`` when no document has errors."""
+    errs = [(d["frame"], d["errors"]) for d in docs if "errors" in d]
+    if not errs:
+        return None
+    parts = [f"errors over {len(errs)} frame(s):"]
+    deg = [e["mean_deg"] for _, e in errs if "mean_deg" in e]
+    if deg:
+        parts.append(f"joints mean {np.mean(deg):.2f} deg;")
+    frame, far = max(errs, key=lambda fe: fe[1]["fingertips_max_mm"])
+    finger = max(far["per_tip_mm"], key=far["per_tip_mm"].get)
+    refs = " / ".join(_AGAINST[r] for r in sorted({e["fingertips_against"] for _, e in errs}))
+    parts.append(f"fingertips mean {np.mean([e['fingertips_mm'] for _, e in errs]):.2f} mm, largest "
+                 f"{far['fingertips_max_mm']:.1f} mm ({frame}, {finger}; against {refs})")
+    return " ".join(parts)
