@@ -225,15 +225,20 @@ def test_result_errors_use_the_truths_own_fingertips(hand, capsys):
     tips = np.asarray(tips_and_joints(hand, jnp.asarray(p))[0], np.float64)
     res = SimpleNamespace(pose=p, trace_pose=np.stack([base_pose(), p]))
     moved = {n: tips[i] + [0.0, 3.0 * (i + 1), 4.0 * (i + 1)] for i, n in enumerate(TIP_NAMES) if n != "ring"}
-    e = errors(hand, res, Truth(p, moved), tips, 1)
+    e = errors(hand, res, Truth(p, moved), tips)
     assert e["fingertips_against"] == "truth fingertips" and set(e["per_tip_mm"]) == set(moved)
     want = {n: 5.0 * (TIP_NAMES.index(n) + 1) for n in moved}
     assert all(abs(e["per_tip_mm"][n] - want[n]) < 1e-3 for n in moved)
     assert abs(e["fingertips_mm"] - np.mean(list(want.values()))) < 1e-3 and e["mean_deg"] < 1e-4
-    assert len(e["trace_deg"]) == 2 and e["trace_deg"][-1] < 1e-4
-    drawn = errors(hand, res, Truth(p), tips, 1)
+    from jaxhand.fit.report import result_doc
+    full = SimpleNamespace(**vars(res), method="lm", ok=True, status="converged", quality=None, consistency=None,
+                           dropped=(), inside_rate=1.0, iterations=1, time_ms={}, trace_cost=np.zeros(2),
+                           trace_inside=np.ones(2))
+    trace = result_doc(hand, full, Truth(p, moved), "f", FitSettings())["trace"]["mean_error_deg"]
+    assert len(trace) == 2 and trace[-1] < 1e-4
+    drawn = errors(hand, res, Truth(p), tips)
     assert drawn["fingertips_against"] == "truth pose, drawn" and drawn["fingertips_mm"] < 1e-3
-    only = errors(hand, res, Truth(None, moved), tips, 1)
+    only = errors(hand, res, Truth(None, moved), tips)
     assert "mean_deg" not in only and abs(only["fingertips_mm"] - e["fingertips_mm"]) < 1e-6
     # The printed row names the reference and the farthest finger.
     from jaxhand.fit.report import print_row

@@ -314,8 +314,8 @@ def _run_frames(args, job: _Job) -> int:
                 _print_row(d)
     if not args.quiet:
         print(f"first frame with compilation: {compile_s:.1f} s (times above are after warm-up)")
-        if error_summary(rows):
-            print(error_summary(rows))
+        if line := error_summary(rows):
+            print(line)
         print(f"wrote {len(rows)} result file(s) to {out}/")
         bad = [d["frame"] for d in rows if d["quality"]["flag"] != "good"]
         if bad:
@@ -371,8 +371,8 @@ def _run_track(args, job: _Job) -> int:
         else:
             rate = "too few frames for a rate"
         print(f"tracked {len(results)} frames: {rate}, {n_re} (re)initialisation(s)")
-        if error_summary(docs):
-            print(error_summary(docs))
+        if line := error_summary(docs):
+            print(line)
         print(f"wrote {len(results)} result file(s) to {job.out}/")
     if args.calibrate_shape:
         return _write_tracked_profile(args, job, shape, results)

@@ -56,32 +56,28 @@ def result_doc(model, res, truth, frame, fs) -> dict:
                   "inside_rate": np.asarray(res.trace_inside)[: it + 1].round(5).tolist()},
     }
     if truth is not None:
-        doc["errors"] = errors(model, res, truth, tips, it)
-        if "trace_deg" in doc["errors"]:
-            doc["trace"]["mean_error_deg"] = doc["errors"].pop("trace_deg")
+        doc["errors"] = errors(model, res, truth, tips)
+        if truth.pose is not None:  # angles only for the trace (no program whose shape follows its length)
+            doc["trace"]["mean_error_deg"] = np.asarray(
+                pose_errors(np.asarray(res.trace_pose)[: it + 1], truth.pose)["mean_deg"]).round(4).tolist()
     return doc
 
 
-def errors(model, res, truth: Truth, tips, it: int) -> dict:
+def errors(model, res, truth: Truth, tips) -> dict:
     """The result's errors against the frame's truth: the finger angles (where it gives a
     pose) and the fingertips, against the truth's measured fingertips where it gives them
     (the hand's own: a hand that is not jaxhand's mesh puts them elsewhere than the model
     drawn at its pose), else against the true pose drawn by the fitted model."""
     out = {}
     if truth.pose is not None:
-        # Angles only for the trace, and the truth's fingertips from the program that gave
-        # the fit's: no program whose shape follows the iteration count (each new count was
-        # a compile of its own, ~0.3 s, on every run).
         ef = pose_errors(np.asarray(res.pose, np.float64), truth.pose)
         out.update(mean_deg=float(ef["mean_deg"]), max_deg=float(ef["max_deg"]))
         out["per_dof_deg"] = {DOF_NAMES[i]: float(v) for i, v in zip(FINGER_DOFS, ef["per_dof_deg"])}
-        out["trace_deg"] = np.asarray(pose_errors(np.asarray(res.trace_pose)[: it + 1], truth.pose)["mean_deg"]
-                                      ).round(4).tolist()
     if truth.tips:
         names = [n for n in TIP_NAMES if n in truth.tips]
-        true_tips, ref = np.stack([truth.tips[n] for n in names]), "truth fingertips"
+        true_tips, ref = np.stack([truth.tips[n] for n in names]), _MEASURED
         tips = tips[[TIP_NAMES.index(n) for n in names]]
-    else:
+    else:  # the truth's fingertips from the program that gave the fit's
         names = list(TIP_NAMES)
         true_tips, ref = np.asarray(tips_and_joints(model, f32(truth.pose))[0], np.float64), "truth pose, drawn"
     e = np.linalg.norm(tips - true_tips, axis=-1)
@@ -107,14 +103,20 @@ def print_row(d):
     if "errors" in d:
         e = d["errors"]
         angles = f"error mean {e['mean_deg']:.2f} deg, max {e['max_deg']:.2f} deg, " if "mean_deg" in e else "error: "
-        worst = max(e["per_tip_mm"], key=e["per_tip_mm"].get)
-        against = ", against the truth's fingertips" if e["fingertips_against"] == "truth fingertips" else ""
+        worst = _farthest(e)
+        against = f", against {_AGAINST[_MEASURED]}" if e["fingertips_against"] == _MEASURED else ""
         s += (f"\n      {angles}fingertips {e['fingertips_mm']:.2f} mm (largest: {worst} "
               f"{e['per_tip_mm'][worst]:.1f} mm{against})")
     print(s)
 
 
-_AGAINST = {"truth fingertips": "the truth's fingertips", "truth pose, drawn": "the truth's pose drawn by the model"}
+_MEASURED = "truth fingertips"  # ``fingertips_against``: the truth's own; else "truth pose, drawn"
+_AGAINST = {_MEASURED: "the truth's fingertips", "truth pose, drawn": "the truth's pose drawn by the model"}
+
+
+def _farthest(e) -> str:
+    """The finger of an ``errors`` entry whose fingertip is farthest off."""
+    return max(e["per_tip_mm"], key=e["per_tip_mm"].get)
 
 
 def error_summary(docs) -> str | None:
@@ -129,7 +131,7 @@ def error_summary(docs) -> str | None:
     if deg:
         parts.append(f"joints mean {np.mean(deg):.2f} deg;")
     frame, far = max(errs, key=lambda fe: fe[1]["fingertips_max_mm"])
-    finger = max(far["per_tip_mm"], key=far["per_tip_mm"].get)
+    finger = _farthest(far)
     refs = " / ".join(_AGAINST[r] for r in sorted({e["fingertips_against"] for _, e in errs}))
     parts.append(f"fingertips mean {np.mean([e['fingertips_mm'] for _, e in errs]):.2f} mm, largest "
                  f"{far['fingertips_max_mm']:.1f} mm ({frame}, {finger}; against {refs})")
