@@ -13,11 +13,12 @@ the model, holding
   outside (the clamp beyond) and ``max_inside`` mm inside (by default 1.5 cells: the
   depth any reading of the fitters depends on, see :func:`build_field`).
 
-The distance transform is the exact separable squared-EDT (Saito-Toriwaki / Felzenszwalb:
-the first pass the 1-D distance on each line by doubling, the others min-plus windows),
-each pass limited to a window of ``max_dist`` mm (exact within it, clamped beyond): its
-cost follows the crop the hand occupies, not the 512 mm workspace. Everything is
-jittable: the fitter may build the field inside its own ``jax.jit``.
+A field may instead be held as a smaller near grid and the whole crop at twice the cell
+around it, blended over the near grid's outer cells (``near``, see :func:`build_field`:
+a quarter of level 8's build time). The transform (:mod:`jaxhand.edt`) is the exact
+separable squared EDT, each pass limited to a window of ``max_dist`` mm: its cost follows
+the crop, not the 512 mm workspace. Everything is jittable: the fitter may build the
+field inside its own ``jax.jit``.
 
 Sampling (all jittable and differentiable in the points, cheap for a few thousand points):
 :func:`field_distance` (trilinear; 0 inside unless ``signed``), :func:`field_inside` (the
@@ -39,27 +40,32 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .carve import BLACK, GRAY, VoxelModel, CHILD_BITS as _CHILD_BITS, unpack_codes as _unpack
+from .carve import VoxelModel
+from .carve.crop import crop_occupancy, occupied_bounds, occupied_lists
+from . import edt as _edt
 from .errors import CarveError
 from .program_cache import cached_jit
 from .tracing import is_traced
 
 __all__ = ["Field", "build_field", "field_distance", "field_inside", "field_direction", "field_sample",
-           "field_value_and_grad", "default_crop"]
-
-_BIG = 30000  # "no site within the window" in the int16 squared distances
+           "field_value_and_grad", "default_crop", "NEAR_L8"]
 
 
 class Field(eqx.Module):
-    """A distance field on a ``(crop, crop, crop)`` grid of cubic cells.
+    """A distance field on cubic cells: a near grid at the field's resolution and, where the
+    crop is larger than it, the whole crop at the next coarser level around it.
 
-    ``sdf``: ``(C, C, C)`` float32 signed distance at cell centres (mm, < 0 inside, clamped
-    to ``[-max_inside, max_dist]``); ``occ``: ``(C, C, C)`` bool occupied cells; ``origin``:
-    ``(3,)`` world position (mm) of the crop's minimum corner (cell ``[i, j, k]`` spans
-    ``origin + cell * [i, j, k]`` to ``+ cell``); ``cell``: edge (mm, static); ``centroid``:
-    ``(3,)`` mean of the occupied cell centres (mm; the crop centre for an empty model);
-    ``truncated``: ``()`` bool, the model with its ``max_dist`` margin does not fit the crop
-    (distances near the crop border are then too large); ``empty``: ``()`` bool.
+    ``sdf``: ``(N, N, N)`` float32 signed distance at the near grid's cell centres (mm,
+    < 0 inside, clamped to ``[-max_inside, max_dist]``); ``occ``: ``(N, N, N)`` bool
+    occupied cells; ``origin``: ``(3,)`` world position (mm) of the near grid's minimum
+    corner (cell ``[i, j, k]`` spans ``origin + cell * [i, j, k]`` to ``+ cell``);
+    ``cell``: edge (mm, static). ``far_sdf``, ``far_occ``, ``far_origin``: the same for
+    the far grid (``crop / 2`` cells a side of ``far_cell = 2 * cell`` mm; ``far_cell`` is
+    0 and the far arrays are placeholders ``(1, 1, 1)`` when the near grid is the whole
+    crop). ``centroid``: ``(3,)`` mean of the occupied cell centres (mm; the crop centre
+    for an empty model); ``truncated``: ``()`` bool, the model with its ``max_dist``
+    margin does not fit the crop (distances near the crop border are then too large);
+    ``empty``: ``()`` bool.
     """
 
     sdf: jax.Array
@@ -68,17 +74,27 @@ class Field(eqx.Module):
     centroid: jax.Array
     truncated: jax.Array
     empty: jax.Array
+    far_sdf: jax.Array
+    far_occ: jax.Array
+    far_origin: jax.Array
     cell: float = eqx.field(static=True)
     max_dist: float = eqx.field(static=True)
     max_inside: float = eqx.field(static=True)
+    far_cell: float = eqx.field(static=True, default=0.0)
+
+    @property
+    def near(self) -> int:
+        """Cells a side of the near (full-resolution) grid."""
+        return int(self.sdf.shape[-1])
 
     @property
     def crop(self) -> int:
-        return int(self.sdf.shape[-1])
+        """Cells a side (at ``cell``) of the whole crop the field covers."""
+        return 2 * int(self.far_sdf.shape[-1]) if self.far_cell else self.near
 
     def centers(self) -> jax.Array:
-        """``(C, C, C, 3)`` cell centres (mm)."""
-        c = (jnp.arange(self.crop, dtype=jnp.float32) + 0.5) * self.cell
+        """``(N, N, N, 3)`` the near grid's cell centres (mm)."""
+        c = (jnp.arange(self.near, dtype=jnp.float32) + 0.5) * self.cell
         g = jnp.stack(jnp.meshgrid(c, c, c, indexing="ij"), -1)
         return self.origin + g
 
@@ -89,192 +105,64 @@ def default_crop(cell: float, *, extent_mm: float = 384.0) -> int:
     return int(-(-math.ceil(extent_mm / cell) // 8) * 8)
 
 
-# --------------------------------------------------------------------------- occupancy crop
+#: The near grid (cells a side) that makes level 8's default 192-cell crop a two-grid
+#: field (``build_field(..., near=NEAR_L8)``, ``FitSettings.field_near``): 256 mm at 2 mm.
+#: The transform's cost grows faster than its cells past it (the passes outgrow the
+#: caches): the 192-cell grid took 4-5x the time of a 128-cell one (docs/speed.md).
+NEAR_L8 = 128
+
+#: Cells (of the near grid) over which a two-grid field's value passes from the near grid
+#: to the far one, inward from the near grid's outermost cell centres.
+BLEND = 4
 
 
-def _occupied_lists(vm: VoxelModel):
-    """Per level ``l`` (1..L): ``(coords (8 * cap, 3) int32, occupied (8 * cap,) bool)``."""
-    out = []
-    for lv in range(1, vm.level + 1):
-        par = _unpack(vm.parents[lv - 1])  # (cap, 3)
-        col = vm.colours[lv - 1]  # (8, cap)
-        xyz = (2 * par[None, :, :] + jnp.asarray(_CHILD_BITS)[:, None, :]).reshape(-1, 3)
-        occ = (col == BLACK) | ((col == GRAY) if lv == vm.level else False)
-        out.append((xyz, occ.reshape(-1)))
-    return out
-
-
-def _bbox(lists, F):
-    """Bounds (inclusive, cells at level F) of the occupied octants and whether any."""
-    lo = jnp.full((3,), 2 ** 30, jnp.int32)
-    hi = jnp.full((3,), -(2 ** 30), jnp.int32)
-    for lv, (xyz, occ) in enumerate(lists, start=1):
-        if lv <= F:
-            a, b = xyz << (F - lv), ((xyz + 1) << (F - lv)) - 1
-        else:
-            a = b = xyz >> (lv - F)
-        lo = jnp.minimum(lo, jnp.min(jnp.where(occ[:, None], a, 2 ** 30), axis=0))
-        hi = jnp.maximum(hi, jnp.max(jnp.where(occ[:, None], b, -(2 ** 30)), axis=0))
-    return lo, hi, jnp.all(hi >= lo)
-
-
-def _scatter_true(grid, rel, ok):
-    # 3-D indices on the 3-D grid: a flattened view makes XLA emit the producer of ``grid``
-    # as one flat loop with per-cell index arithmetic (10x slower).
-    S = grid.shape[0]
-    inb = ok & jnp.all((rel >= 0) & (rel < S), axis=-1)
-    rel = jnp.where(inb[:, None], rel, S)
-    return grid.at[rel[:, 0], rel[:, 1], rel[:, 2]].set(True, mode="drop")
-
-
-def _crop_occupancy(lists, o_F, F, C, pred):
-    """Occupancy ``(C, C, C)`` at level F of the crop starting at cell ``o_F`` (3,), built
-    coarse to fine: the grid of level l covers the crop, is upsampled x2 into level l + 1
-    and receives that level's BLACK octants; octants finer than F land in their cell."""
-    size_at = lambda lv: ((C - 1) >> (F - lv)) + 2
-    # Per-level crop origins, computed once into a buffer: left in the fusions, XLA would
-    # re-derive these scalars for every cell of the grids.
-    offs = _materialise(pred, lambda o: jnp.stack([o >> (F - lv) for lv in range(F + 1)]), o_F)  # (F + 1, 3)
-    grid = jnp.zeros((size_at(1),) * 3, bool)
-    for lv in range(1, F + 1):
-        if lv > 1:
-            S = size_at(lv)
-            up = jnp.broadcast_to(grid[:, None, :, None, :, None], (grid.shape[0], 2) * 3).reshape(
-                (2 * grid.shape[0],) * 3)
-            d = offs[lv] - 2 * offs[lv - 1]  # 0 or 1
-            grid = jax.lax.dynamic_slice(up, (d[0], d[1], d[2]), (S, S, S))
-        xyz, occ = lists[lv - 1]
-        grid = _scatter_true(grid, xyz - offs[lv], occ)
-    for lv in range(F + 1, len(lists) + 1):
-        xyz, occ = lists[lv - 1]
-        grid = _scatter_true(grid, (xyz >> (lv - F)) - offs[F], occ)
-    return grid[:C, :C, :C]
-
-
-# --------------------------------------------------------------------------- distance transform
-
-
-def _materialise(pred, f, x):
-    # A conditional's branch is a fusion boundary (``pred`` is true at run time but unknown
-    # to the compiler): without it XLA fuses, e.g., the next pass's 2 W + 1 shifted reads
-    # into this pass's and recomputes it (2 W + 1)**2 times.
-    return jax.lax.cond(pred, f, lambda x: jax.tree.map(jnp.zeros_like, jax.eval_shape(f, x)), x)
-
-
-def _fill(g, axis, n, fill):
-    """A block of ``fill`` shaped as ``g`` but ``n`` cells long along ``axis``."""
-    shape = list(g.shape)
-    shape[axis] = n
-    return jnp.full(shape, fill, g.dtype)
-
-
-def _padded(g, axis, W, fill):
-    """``g`` with ``W`` cells of ``fill`` before and after along ``axis``, as a concatenation
-    that XLA fuses into the pass computing ``g`` (a ``pad`` is a copy of its own)."""
-    blk = _fill(g, axis, W, fill)
-    return jnp.concatenate([blk, g, blk], axis=axis)
-
-
-def _minplus(gp, axis, W):
-    """``out[x] = min_{|d| <= W} g[x + d] + d**2`` along ``axis`` (int16), from ``gp`` =
-    ``g`` padded by ``W`` cells of ``_BIG`` along that axis (:func:`_padded`: sites outside
-    the array count as absent); ``out`` has ``g``'s shape."""
-    n = gp.shape[axis] - 2 * W
-    out = jax.lax.slice_in_dim(gp, W, W + n, axis=axis)
-    for d in range(1, W + 1):
-        dd = jnp.int16(d * d)
-        out = jnp.minimum(out, jax.lax.slice_in_dim(gp, W + d, W + d + n, axis=axis) + dd)
-        out = jnp.minimum(out, jax.lax.slice_in_dim(gp, W - d, W - d + n, axis=axis) + dd)
-    return jnp.minimum(out, _BIG)
-
-
-def _shifted(g, s, axis, fill):
-    """``g`` shifted by ``s`` cells along ``axis`` (``out[x] = g[x + s]``; ``fill`` beyond),
-    as a slice and a concatenation, which XLA fuses into the consumer (a ``pad`` and a
-    slice would be a copy each)."""
-    n, a = g.shape[axis], abs(s)
-    if a >= n:  # shifted out entirely (a window wider than the array)
-        return _fill(g, axis, n, fill)
-    blk = _fill(g, axis, a, fill)
-    if s > 0:
-        return jnp.concatenate([jax.lax.slice_in_dim(g, a, n, axis=axis), blk], axis=axis)
-    return jnp.concatenate([blk, jax.lax.slice_in_dim(g, 0, n - a, axis=axis)], axis=axis)
-
-
-def _line_distance(sites, axis, W, pred):
-    """Distance (cells, int16) along ``axis`` to the nearest site on the cell's line, exact
-    up to ``W`` (beyond: > ``W``). By doubling: after the step of shift ``s`` every distance
-    below ``2 s`` is exact (the cell ``s`` nearer to its site has an exact distance by then,
-    and its own plus ``s``), so ``ceil(log2(W + 1))`` steps of 3 reads replace one step of
-    ``2 W + 1``; in ``uint8`` where the values fit (``W`` <= 50), ``int16`` beyond (the
-    passes are bound by memory traffic; docs/speed.md has the figures)."""
-    dt = jnp.uint8 if 5 * W + 4 <= 255 else jnp.int16
-    far = dt(4 * W + 4)
-    d = jnp.where(sites, dt(0), far)
-    s = 1
-    while s <= W:
-        step = lambda d, s=s: jnp.minimum(d, jnp.minimum(_shifted(d, s, axis, far), _shifted(d, -s, axis, far))
-                                          + dt(s))
-        d = _materialise(pred, step, d)
-        s *= 2
-    return d
-
-
-def _box_edt(sites, pred):
-    """:func:`_sq_edt` with a one-cell window, the general passes' values exactly (``_BIG``
-    where the 3 x 3 x 3 box holds no site): an offset of at most one cell is its own square,
-    so each pass adds 1, in ``uint8`` until the last (half the traffic, one pass fewer)."""
-    far = jnp.uint8(4)
-    d = jnp.where(sites, jnp.uint8(0), far)
-    box = lambda d, axis: jnp.minimum(d, jnp.minimum(_shifted(d, 1, axis, far), _shifted(d, -1, axis, far))
-                                      + jnp.uint8(1))
-    for axis in (0, 1):
-        d = _materialise(pred, lambda d, axis=axis: box(d, axis), d)
-    d = box(d, 2)
-    return jnp.where(d < 4, d.astype(jnp.int16), jnp.int16(_BIG))
-
-
-def _sq_edt(sites, W, pred):
-    """Squared distance (cells^2, int16) from each cell centre to the nearest site, exact
-    up to ``W`` cells (beyond: >= W**2 + 1 or ``_BIG``). The first pass (binary sites, axis
-    0) is the 1-D distance on each line (:func:`_line_distance`), squared; the others are
-    min-plus passes. A one-cell window (the inside's default) is :func:`_box_edt`."""
-    if W == 1:
-        return _box_edt(sites, pred)
-    d = _line_distance(sites, 0, W, pred)
-    g = _materialise(pred, lambda d: _padded(jnp.where(d <= W, d.astype(jnp.int16) ** 2, jnp.int16(_BIG)), 1, W,
-                                             _BIG), d)
-    g = _materialise(pred, lambda g: _padded(_minplus(g, 1, W), 2, W, _BIG), g)
-    return _materialise(pred, lambda g: _minplus(g, 2, W), g)
-
-
-def _field_core(vm: VoxelModel, center=None, *, F, C, Wo, Wi, max_dist, max_inside):
-    cell = vm.size / 2 ** F
-    lists = _occupied_lists(vm)
-    lo, hi, any_occ = _bbox(lists, F)
-    centre = jnp.where(any_occ, (lo + hi + 1) // 2, 2 ** (F - 1))
-    if center is not None:  # the caller knows where the hand is (e.g. a forearm runs off)
-        centre = jnp.floor((center - vm.origin) / cell).astype(jnp.int32)
-    o_F = (centre - C // 2).astype(jnp.int32)
-    pred = vm.origin[0] == vm.origin[0]  # true at run time (finite origin), unknown to XLA
-    occ = _crop_occupancy(lists, o_F, F, C, pred)
-    d_out = jnp.sqrt(_sq_edt(occ, Wo, pred).astype(jnp.float32))
-    d_in = jnp.sqrt(_sq_edt(~occ, Wi, pred).astype(jnp.float32))
+def _grid(lists, centre, F, C, Wo, Wi, cell, max_dist, max_inside, pred):
+    """One grid of ``C`` cells a side at level ``F`` centred on cell ``centre``: its
+    occupancy, signed distances (mm) and first cell ``o`` (level-F cells)."""
+    o = (centre - C // 2).astype(jnp.int32)
+    occ = crop_occupancy(lists, o, F, C, pred)
+    d_out = jnp.sqrt(_edt.sq_edt(occ, Wo, pred).astype(jnp.float32))
+    d_in = jnp.sqrt(_edt.sq_edt(~occ, Wi, pred).astype(jnp.float32))
     sdf = jnp.where(occ, -(d_in - 0.5) * cell, (d_out - 0.5) * cell)
-    sdf = jnp.clip(sdf, -max_inside, max_dist).astype(jnp.float32)
-    origin = vm.origin + o_F.astype(jnp.float32) * cell
-    # Centroid of the occupied cells (the fallback target of far points).
+    return occ, jnp.clip(sdf, -max_inside, max_dist).astype(jnp.float32), o
+
+
+def _centroid_cells(occ):
+    """Mean of the occupied cell centres (cells; the grid's centre when none)."""
+    C = occ.shape[0]
     ii = (jnp.arange(C, dtype=jnp.float32) + 0.5)
     w = occ.astype(jnp.float32)
     n = jnp.sum(w)
     cx = jnp.sum(w.sum((1, 2)) * ii)
     cy = jnp.sum(w.sum((0, 2)) * ii)
     cz = jnp.sum(w.sum((0, 1)) * ii)
-    cen_cells = jnp.where(n > 0, jnp.stack([cx, cy, cz]) / jnp.maximum(n, 1.0), C / 2.0)
+    return jnp.where(n > 0, jnp.stack([cx, cy, cz]) / jnp.maximum(n, 1.0), C / 2.0)
+
+
+def _field_core(vm: VoxelModel, center=None, *, F, C, N, Wo, Wi, Wf, max_dist, max_inside):
+    cell = vm.size / 2 ** F
+    lists = occupied_lists(vm)
+    lo, hi, any_occ = occupied_bounds(lists, F)
+    centre = jnp.where(any_occ, (lo + hi + 1) // 2, 2 ** (F - 1))
+    if center is not None:  # the caller knows where the hand is (e.g. a forearm runs off)
+        centre = jnp.floor((center - vm.origin) / cell).astype(jnp.int32)
+    pred = vm.origin[0] == vm.origin[0]  # true at run time (finite origin), unknown to XLA
+    occ, sdf, o_N = _grid(lists, centre, F, N, Wo, Wi, cell, max_dist, max_inside, pred)
+    origin = vm.origin + o_N.astype(jnp.float32) * cell
+    if N == C:  # one grid: the near grid is the whole crop
+        far_sdf, far_occ, far_origin, o_ext = jnp.zeros((1, 1, 1), jnp.float32), jnp.zeros((1, 1, 1), bool), origin, o_N
+        centroid = origin + _centroid_cells(occ) * cell
+    else:  # the crop at the next coarser level, around the near grid
+        far_occ, far_sdf, o_far = _grid(lists, centre >> 1, F - 1, C // 2, Wf, 1, 2 * cell, max_dist, max_inside,
+                                        pred)
+        far_origin = vm.origin + o_far.astype(jnp.float32) * (2 * cell)
+        o_ext = 2 * o_far
+        centroid = far_origin + _centroid_cells(far_occ) * (2 * cell)
     m_cells = int(math.ceil(max_dist / cell))
-    truncated = any_occ & (jnp.any(lo - o_F < m_cells) | jnp.any(o_F + C - 1 - hi < m_cells))
-    return Field(sdf, occ, origin, origin + cen_cells * cell, truncated, ~any_occ,
-                 cell=float(cell), max_dist=float(max_dist), max_inside=float(max_inside))
+    truncated = any_occ & (jnp.any(lo - o_ext < m_cells) | jnp.any(o_ext + C - 1 - hi < m_cells))
+    return Field(sdf, occ, origin, centroid, truncated, ~any_occ, far_sdf, far_occ, far_origin,
+                 cell=float(cell), max_dist=float(max_dist), max_inside=float(max_inside),
+                 far_cell=float(2 * cell) if N < C else 0.0)
 
 
 def _field_any(vm, center=None, **kw):
@@ -286,17 +174,21 @@ def _field_any(vm, center=None, **kw):
     return core(vm, center)
 
 
-def _field_arrays(vm, center, F, C, Wo, Wi, max_dist, max_inside):
+_STATIC = ("F", "C", "N", "Wo", "Wi", "Wf", "max_dist", "max_inside")
+_ARRAYS = ("sdf", "occ", "origin", "centroid", "truncated", "empty", "far_sdf", "far_occ", "far_origin")
+
+
+def _field_arrays(vm, center, F, C, N, Wo, Wi, Wf, max_dist, max_inside):
     """:func:`_field_any`'s field as its arrays (the program store keeps tuples of arrays;
     the static fields come back from the arguments)."""
-    f = _field_any(vm, center, F=F, C=C, Wo=Wo, Wi=Wi, max_dist=max_dist, max_inside=max_inside)
-    return f.sdf, f.occ, f.origin, f.centroid, f.truncated, f.empty
+    f = _field_any(vm, center, F=F, C=C, N=N, Wo=Wo, Wi=Wi, Wf=Wf, max_dist=max_dist, max_inside=max_inside)
+    return tuple(getattr(f, k) for k in _ARRAYS)
 
 
 #: The eager field build, kept in the program store (:mod:`jaxhand.program_cache`): a second
 #: process skips its tracing and lowering (~0.45 s of the README command's second run).
 #: XLA's default options (the classic emitters ran it ~2x slower).
-_field_stored = cached_jit(_field_arrays, static_argnames=("F", "C", "Wo", "Wi", "max_dist", "max_inside"))
+_field_stored = cached_jit(_field_arrays, static_argnames=_STATIC)
 
 
 def _window(clamp_mm: float, cell: float) -> int:
@@ -310,7 +202,7 @@ def _window(clamp_mm: float, cell: float) -> int:
 
 def build_field(vm: VoxelModel, *, level: int | None = None, crop: int | None = None,
                 max_dist: float = 64.0, max_inside: float | None = None, cell_mm: float | None = None,
-                center=None) -> Field:
+                center=None, near: int | None = None) -> Field:
     """The distance field of a voxel model (see the module docstring).
 
     ``level``: the field's resolution level (cell = ``vm.size / 2**level``; default
@@ -328,6 +220,15 @@ def build_field(vm: VoxelModel, *, level: int | None = None, crop: int | None = 
     is exact under this clamp. The fits are therefore the same as with a deeper clamp
     (tested); the inside transform's windows are 1 cell instead of 4 (7 at level 8).
     Pass a larger ``max_inside`` for true depths inside the model.
+    ``near``: cells a side of the grid held at the field's resolution, at most (default:
+    the whole crop, one grid). A smaller ``near`` (:data:`NEAR_L8` = 128 at level 8, whose crop is
+    192) makes a two-grid field: the near grid, centred as the crop, and the whole crop at
+    twice the cell (``far_*``; the crop must be even). Sampling reads the near grid,
+    blended into the far one over its outer :data:`BLEND` cells, and the far grid beyond;
+    each is the exact EDT of its own occupancy, so the values deeper than the blend are the
+    one-grid field's where the model lies in the near grid, and within one far cell of them
+    elsewhere. The level 8 build then takes about a quarter of the time, and a sampling of
+    a few thousand points twice as long (docs/speed.md has both, and what they do to the fits).
     ``center``: world point (mm) the crop is centred on (default: the centre of the
     model's bounding box). Give the hand's expected centre when the model holds more than
     the hand (a forearm entering from the border): the crop then stays on the hand, the
@@ -356,8 +257,12 @@ def build_field(vm: VoxelModel, *, level: int | None = None, crop: int | None = 
     C = default_crop(cell) if crop is None else int(crop)
     if C < 8:
         raise CarveError(f"build_field: crop must be >= 8 cells, got {crop}")
-    kw = dict(F=F, C=C, Wo=_window(max_dist, cell), Wi=_window(max_inside, cell),
-              max_dist=float(max_dist), max_inside=float(max_inside))
+    N = C if near is None else min(int(near), C)
+    if N < C and (N < 2 * BLEND + 2 or C % 2 or F < 2):
+        raise CarveError(f"build_field: a near grid must have >= {2 * BLEND + 2} cells a side, in an even crop at "
+                         f"a level >= 2; got near={near}, crop={C}, level={F}")
+    kw = dict(F=F, C=C, N=N, Wo=_window(max_dist, cell), Wi=_window(max_inside, cell),
+              Wf=_window(max_dist, 2 * cell), max_dist=float(max_dist), max_inside=float(max_inside))
     if center is not None:
         # Checked in NumPy where it is concrete (eager jnp operations are a dispatch each).
         center = jnp.asarray(center, jnp.float32) if is_traced(center) else np.asarray(center, np.float32)
@@ -366,7 +271,7 @@ def build_field(vm: VoxelModel, *, level: int | None = None, crop: int | None = 
     if is_traced(vm.origin):
         return _field_any(vm, center, **kw)
     field = Field(*_field_stored(vm, center, **kw), cell=float(cell), max_dist=float(max_dist),
-                  max_inside=float(max_inside))
+                  max_inside=float(max_inside), far_cell=float(2 * cell) if N < C else 0.0)
     if center is None and np.any(np.asarray(field.truncated)):
         warnings.warn(f"build_field: the voxel model with a {max_dist:g} mm margin does not fit the "
                       f"{C} x {cell:g} mm = {C * cell:g} mm crop; distances near the crop border are "
@@ -392,20 +297,15 @@ def _check_field(field, pts, what):
     return pts
 
 
-def field_value_and_grad(field: Field, pts):
-    """The signed distance (mm) at points ``(..., 3)`` (trilinear in the cell-centre values,
-    negative inside; not clamped at 0 as :func:`field_distance` is) and its analytic
-    gradient (mm/mm) ``(..., 3)``, in one pass of 8 look-ups a point. Outside the crop the
-    coordinates are clamped to its border cells (gradient 0 across). Not jitted and not
-    checked (inlined by the caller's ``jit``: the ``lm`` residuals' explicit Jacobian
-    uses it); the gradient equals ``jax.grad`` of ``field_distance(..., signed=True)``."""
-    C = field.crop
-    q = (pts - field.origin) / field.cell - 0.5  # cell-centre coordinates
+def _trilinear(sdf, q):
+    """Trilinear value of a ``(C, C, C)`` grid at cell-centre coordinates ``q`` (..., 3)
+    (clamped to the grid) and its gradient in cells (0 across the border outside)."""
+    C = sdf.shape[-1]
     qc = jnp.clip(q, 0.0, C - 1.0)
     i0 = jnp.clip(jnp.floor(qc).astype(jnp.int32), 0, C - 2)
     f = qc - i0.astype(jnp.float32)
     base = (i0[..., 0] * C + i0[..., 1]) * C + i0[..., 2]
-    flat = field.sdf.reshape(-1)
+    flat = sdf.reshape(-1)
     v = {c: flat.at[base + (c[0] * C + c[1]) * C + c[2]].get(mode="promise_in_bounds") for c in _CORNERS}
     fx, fy, fz = f[..., 0], f[..., 1], f[..., 2]
     lerp = lambda a, b, t: a + (b - a) * t
@@ -420,17 +320,56 @@ def field_value_and_grad(field: Field, pts):
     gz = lerp(lerp(v[0, 0, 1] - v[0, 0, 0], v[0, 1, 1] - v[0, 1, 0], fy),
               lerp(v[1, 0, 1] - v[1, 0, 0], v[1, 1, 1] - v[1, 1, 0], fy), fx)
     inside_crop = (q >= 0.0) & (q <= C - 1.0)
-    grad = jnp.where(inside_crop, jnp.stack([gx, gy, gz], -1), 0.0) / field.cell
-    return val, grad
+    return val, jnp.where(inside_crop, jnp.stack([gx, gy, gz], -1), 0.0)
 
 
-def _inside(field, pts):
-    C = field.crop
-    idx = jnp.floor((pts - field.origin) / field.cell).astype(jnp.int32)
+def _near_weight(field, q):
+    """The near grid's share of a two-grid field's value at near cell-centre coordinates
+    ``q``: 1 deeper than :data:`BLEND` cells inside its outermost centres, falling linearly
+    to 0 at them (0 beyond), and its gradient (mm^-1)."""
+    lo, hi = q, field.near - 1.0 - q  # (..., 3) cells in from the outermost centres, each side
+    m_ax = jnp.minimum(lo, hi)
+    m = jnp.min(m_ax, axis=-1)
+    ramp = (m > 0.0) & (m < BLEND)
+    # d m / d q: +-1 along the axis (and side) that is nearest (ties have measure zero)
+    dm = jnp.where(m_ax == m[..., None], jnp.where(lo <= hi, 1.0, -1.0), 0.0)
+    return jnp.clip(m / BLEND, 0.0, 1.0), jnp.where(ramp[..., None], dm / (BLEND * field.cell), 0.0)
+
+
+def field_value_and_grad(field: Field, pts):
+    """The signed distance (mm) at points ``(..., 3)`` (trilinear in the cell-centre values,
+    negative inside; not clamped at 0 as :func:`field_distance` is) and its analytic
+    gradient (mm/mm) ``(..., 3)``, in one pass of 8 look-ups a point (16 for a two-grid
+    field: the near value blended into the far one near the near grid's border, see
+    :func:`build_field`). Outside the crop the coordinates are clamped to its border cells
+    (gradient 0 across). Not jitted and not checked (inlined by the caller's ``jit``: the
+    ``lm`` residuals' explicit Jacobian uses it); the gradient equals ``jax.grad`` of
+    ``field_distance(..., signed=True)``."""
+    q = (pts - field.origin) / field.cell - 0.5  # cell-centre coordinates
+    if not field.far_cell:
+        val, grad = _trilinear(field.sdf, q)
+        return val, grad / field.cell
+    w, dw = _near_weight(field, q)
+    val, grad = _trilinear(field.sdf, q)
+    vf, gf = _trilinear(field.far_sdf, (pts - field.far_origin) / field.far_cell - 0.5)
+    grad, gf = grad / field.cell, gf / field.far_cell
+    return vf + w * (val - vf), gf + w[..., None] * (grad - gf) + (val - vf)[..., None] * dw
+
+
+def _occupied(occ, origin, cell, pts):
+    C = occ.shape[-1]
+    idx = jnp.floor((pts - origin) / cell).astype(jnp.int32)
     ok = jnp.all((idx >= 0) & (idx < C), axis=-1)
     idx = jnp.clip(idx, 0, C - 1)
     flat = (idx[..., 0] * C + idx[..., 1]) * C + idx[..., 2]
-    return ok & field.occ.reshape(-1).at[flat].get(mode="promise_in_bounds")
+    return ok, ok & occ.reshape(-1).at[flat].get(mode="promise_in_bounds")
+
+
+def _inside(field, pts):
+    in_near, occ = _occupied(field.occ, field.origin, field.cell, pts)
+    if not field.far_cell:
+        return occ
+    return jnp.where(in_near, occ, _occupied(field.far_occ, field.far_origin, field.far_cell, pts)[1])
 
 
 def _direction(field, pts, grad, inside):

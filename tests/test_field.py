@@ -21,6 +21,7 @@ import importlib  # noqa: E402
 # The module, not the function jaxhand.carve that the package re-exports under that name.
 C = importlib.import_module("jaxhand.carve")
 Fd = importlib.import_module("jaxhand.field")
+E = importlib.import_module("jaxhand.edt")
 from jaxhand.errors import CarveError  # noqa: E402
 from test_carve import SIM, small_masks  # noqa: E402
 
@@ -89,10 +90,10 @@ def test_squared_transform_matches_scipy_for_every_window():
     reach = np.abs(idx - np.indices(sites.shape)).max(0)  # the nearest site's largest axis offset
     pred = jnp.bool_(True)
     for W in (1, 2, 3, 4, 7, 8, 9, 16, 17, 51):  # 51: the first pass in int16 instead of uint8
-        got = np.asarray(jax.jit(lambda s, p, W=W: Fd._sq_edt(s, W, p))(jnp.asarray(sites), pred)).astype(int)
+        got = np.asarray(jax.jit(lambda s, p, W=W: E.sq_edt(s, W, p))(jnp.asarray(sites), pred)).astype(int)
         inw = reach <= W
         np.testing.assert_array_equal(got[inw], d2[inw])
-        assert np.all(got >= np.minimum(d2, Fd._BIG))
+        assert np.all(got >= np.minimum(d2, E.BIG))
         assert np.all(got[d2 > 3 * W * W] >= W * W + 1)  # far cells read as beyond the window
         assert inw.sum() > 100 and ((~inw).sum() > 100 or W > max(sites.shape))  # both sides are exercised
 
@@ -249,7 +250,7 @@ def test_batched_and_level8_and_truncated():
     # when any of its voxels is
     vm8 = C.carve(m1, cams, level=8)
     f8 = Fd.build_field(vm8)
-    assert f8.cell == pytest.approx(2.0) and f8.crop == 192
+    assert f8.cell == pytest.approx(2.0) and f8.crop == 192 and f8.near == 192
     np.testing.assert_array_equal(np.asarray(f8.occ).sum(), vm8.occupancy().sum())
     f8 = Fd.build_field(vm8, level=7)
     assert f8.cell == pytest.approx(4.0)
@@ -265,6 +266,99 @@ def test_batched_and_level8_and_truncated():
     assert bool(small.truncated) and any("crop" in str(x.message) for x in w)
     with pytest.raises(CarveError, match="level"):
         Fd.build_field(vb.frame(0), level=7)
+
+
+@pytest.fixture(scope="module")
+def fields8():
+    """A level 8 model (a spread hand, 200 mm long: its ends 28 mm inside the near grid) and
+    its two-grid field (``near=NEAR_L8``) beside the default one-grid field of the same
+    crop and centre."""
+    cams, masks, _ = small_masks(NAME)
+    vm = C.carve(masks, cams, level=8)
+    lo, hi = vm.bounds()
+    c = ((lo + hi) / 2).astype(np.float32)
+    return vm, c, Fd.build_field(vm, center=c, near=Fd.NEAR_L8), Fd.build_field(vm, center=c)
+
+
+def _near_depth(f, pts):
+    """Cells from a two-grid field's near border (its outermost centres) in to ``pts``."""
+    q = (np.asarray(pts, np.float64) - np.asarray(f.origin)) / f.cell - 0.5
+    return np.minimum(q, f.near - 1 - q).min(-1)
+
+
+def test_level8_field_is_a_near_grid_and_the_crop_at_4mm(fields8):
+    """Level 8's two-grid field: a 128-cell near grid holding the exact EDT of its occupancy
+    (scipy), and the whole 192-cell crop at 4 mm (the level 7 field about the same centre).
+    Sampled anywhere in the crop it equals the one-grid field deeper than ``BLEND`` cells in
+    the near grid, is within one far cell of it elsewhere (where neither is clamped), and has
+    the same inside test in the near grid (a superset beyond: 4 mm cells)."""
+    vm, c, two, one = fields8
+    assert (two.crop, two.near, two.cell, two.far_cell) == (192, 128, 2.0, 4.0)
+    assert (one.crop, one.near, one.far_cell) == (192, 192, 0.0)
+    assert not bool(two.truncated) and not bool(one.truncated)
+    occ, sdf = np.asarray(two.occ), np.asarray(two.sdf)
+    assert occ.sum() == vm.occupancy().sum()  # the model lies in the near grid
+    d_out = ndimage.distance_transform_edt(~occ) * two.cell - two.cell / 2
+    within = ~occ & (d_out <= two.max_dist)
+    np.testing.assert_allclose(sdf[within], d_out[within], atol=1e-3)
+    f7 = Fd.build_field(vm, level=7, center=c, max_inside=two.max_inside)
+    np.testing.assert_array_equal(np.asarray(two.far_sdf), np.asarray(f7.sdf))
+    np.testing.assert_array_equal(np.asarray(two.far_occ), np.asarray(f7.occ))
+    np.testing.assert_allclose(np.asarray(two.far_origin), np.asarray(f7.origin))
+    rng = np.random.default_rng(8)
+    pts = (np.asarray(one.origin) + rng.random((60000, 3)) * one.crop * one.cell).astype(np.float32)
+    v1 = np.asarray(Fd.field_distance(one, pts, signed=True))
+    v2 = np.asarray(Fd.field_distance(two, pts, signed=True))
+    m = _near_depth(two, pts)
+    deep = m >= Fd.BLEND
+    np.testing.assert_allclose(v2[deep], v1[deep], atol=1e-4)
+    rest = ~deep & (v1 < one.max_dist - two.far_cell)
+    assert rest.sum() > 200 and (rest & (m > 0)).sum() > 50  # the blend and the far grid are sampled
+    assert np.all(np.abs(v2[rest] - v1[rest]) <= two.far_cell)
+    i1, i2 = np.asarray(Fd.field_inside(one, pts)), np.asarray(Fd.field_inside(two, pts))
+    in_near = m > -0.5
+    np.testing.assert_array_equal(i2[in_near], i1[in_near])
+    assert np.all(i2[~in_near] >= i1[~in_near])
+
+
+def test_level8_field_is_continuous_and_its_gradient_exact(fields8):
+    """Across the blend and the near grid's border the two-grid field has no step (along
+    lines at 0.05 mm, every change is within the slope of a distance plus the blend's), and
+    its analytic gradient is autodiff's and the finite differences' there."""
+    vm, c, two, one = fields8
+    lo, hi = vm.bounds()
+    ts = np.arange(0.0, 120.0, 0.05, dtype=np.float32)
+    for axis, sign, end in [(2, 1, hi), (2, -1, lo), (0, 1, hi)]:
+        start = c.copy()
+        start[axis] = end[axis]
+        line = np.repeat(start[None], len(ts), 0)
+        line[:, axis] += sign * ts
+        v = np.asarray(Fd.field_distance(two, line, signed=True))
+        m = _near_depth(two, line)
+        crosses = (m[:-1] > 0) & (m[:-1] < Fd.BLEND) & (v[:-1] < two.max_dist - 1)
+        assert crosses.sum() > 20  # the line runs through the blend unclamped
+        assert np.all(np.abs(np.diff(v)) <= 1.5 * 0.05 + 1e-4)
+    rng = np.random.default_rng(9)
+    pts = (np.asarray(one.origin) + rng.random((40000, 3)) * one.crop * one.cell).astype(np.float32)
+    m = _near_depth(two, pts)
+    fn = lambda f, org: np.abs(((pts - np.asarray(org)) / f - 0.5) % 1.0 - 0.5)  # noqa: E731
+    off_planes = np.all((fn(two.cell, two.origin) < 0.45) & (fn(two.far_cell, two.far_origin) < 0.45), -1)
+    off_planes &= np.abs(m - np.round(m)) > 0.05  # off the blend's kinks
+    v1 = np.asarray(Fd.field_distance(one, pts))
+    sel = np.where(off_planes & (m < Fd.BLEND) & (v1 > 1.0) & (v1 < one.max_dist - 10))[0][:300]
+    assert len(sel) > 100
+    p = jnp.asarray(pts[sel])
+    _, grad = Fd.field_value_and_grad(two, p)
+    ga = jax.vmap(jax.grad(lambda x: Fd.field_distance(two, x, signed=True)))(p)
+    np.testing.assert_allclose(np.asarray(grad), np.asarray(ga), atol=1e-4)
+    eps = 0.02
+    fd = np.stack([(np.asarray(Fd.field_distance(two, p + eps * e)) - np.asarray(Fd.field_distance(two, p - eps * e)))
+                   / (2 * eps) for e in np.eye(3, dtype=np.float32)], -1)
+    np.testing.assert_allclose(np.asarray(grad), fd, atol=5e-3)
+    assert Fd.build_field(vm, near=500, level=6).far_cell == 0.0  # a near grid as large as the crop: one grid
+    for bad in (dict(near=9), dict(near=127, crop=191)):
+        with pytest.raises(CarveError, match="near"):
+            Fd.build_field(vm, **bad)
 
 
 def test_empty_model_field():
