@@ -68,13 +68,16 @@ SEARCHES = {
 }
 
 
-def random_study(model, cams, level, n, seed=0, forearm=False, presets=None, title=""):
+def random_study(model, cams, level, n, seed=0, forearm=False, presets=None, title="", near=None):
     P = random_poses(n, seed=seed, spread=0.5)
     print(f"\n== {n} random natural poses (spread 0.5), flat start at the known base, level {level}"
           + (", the silhouettes hold a forearm" if forearm else "") + title + " ==")
     rows = {}
     if presets is None:
-        presets = {m: FitSettings(method=m, level=level) for m in (("lm",) if forearm else ("paper", "lm"))}
+        methods = ("lm",) if forearm else ("paper", "lm")
+        presets = {m: FitSettings(method=m, level=level) for m in methods}
+        if near:  # the same fits on a two-grid field, beside the one grid in this process
+            presets.update({f"{m}-near{near}": FitSettings(method=m, level=level, field_near=near) for m in methods})
     for method, fs in presets.items():
         m0 = render_silhouettes(model, P[0], cams, forearm=forearm)
         t0 = time.perf_counter()
@@ -95,12 +98,12 @@ def random_study(model, cams, level, n, seed=0, forearm=False, presets=None, tit
                         "max_deg": float(E.max()), "tip_mm": float(np.mean(tips)),
                         "inside": float(np.mean(ins)), "iterations": float(np.median(its)),
                         "median_ms": med, "compile_s": compile_s}
-    hdr = f"{'method':11s} {'mean':>6s} {'p95':>6s} {'max':>6s} {'tip mm':>7s} {'inside':>7s} {'iters':>6s} " \
+    hdr = f"{'method':14s} {'mean':>6s} {'p95':>6s} {'max':>6s} {'tip mm':>7s} {'inside':>7s} {'iters':>6s} " \
           f"{'render':>7s} {'carve':>7s} {'field':>7s} {'fit':>8s} {'frame':>8s} {'compile':>8s}"
     print(hdr)
     for k, r in rows.items():
         t = r["median_ms"]
-        print(f"{k:11s} {r['mean_deg']:6.2f} {r['p95_deg']:6.2f} {r['max_deg']:6.1f} {r['tip_mm']:7.2f} "
+        print(f"{k:14s} {r['mean_deg']:6.2f} {r['p95_deg']:6.2f} {r['max_deg']:6.1f} {r['tip_mm']:7.2f} "
               f"{r['inside']:7.3f} {r['iterations']:6.0f} {t['silhouettes']:7.1f} {t['carve']:7.1f} "
               f"{t['field']:7.1f} {t['fit']:8.1f} {t['carve'] + t['field'] + t['fit']:8.1f} {r['compile_s']:7.1f}s")
     print("(errors in degrees over the 25 finger DOFs; times: median ms per frame; frame = carve + field + fit)")
@@ -162,15 +165,17 @@ def main():
     ap.add_argument("--forearm-n", type=int, default=10, help="random poses whose silhouettes hold a forearm")
     ap.add_argument("--search-n", type=int, default=12,
                     help="random poses for the smaller-search rows (0: skip them)")
+    ap.add_argument("--field-near", type=int, default=None,
+                    help="also fit the random poses on a two-grid field of this near grid (FitSettings.field_near)")
     ap.add_argument("--out", default=None, help="write the figures as JSON here")
     a = ap.parse_args()
     levels = [int(x) for x in a.levels.split(",")]
     model, cams = default_hand(), rig("4view")
     print(f"jax {jax.__version__} on {jax.devices()[0].platform}; 4 views 640x480; hand {model.n_verts} vertices")
     out = {"paper_experiment": paper_experiment(model, cams, levels)}
-    out["random"] = {L: random_study(model, cams, L, a.n) for L in levels[:1]}
+    out["random"] = {L: random_study(model, cams, L, a.n, near=a.field_near) for L in levels[:1]}
     if a.forearm_n:
-        out["random_forearm"] = random_study(model, cams, levels[0], a.forearm_n, forearm=True)
+        out["random_forearm"] = random_study(model, cams, levels[0], a.forearm_n, forearm=True, near=a.field_near)
     if a.search_n:
         out["searches"] = random_study(
             model, cams, levels[0], a.search_n, title=", smaller searches than the default",

@@ -427,6 +427,23 @@ def test_field_crop_centre(cams4, scene):
         build_field(vm, center=[0.0, np.nan, 0.0])
 
 
+def test_field_near_setting_reaches_the_field(cams4, scene, tmp_path):
+    """``FitSettings.field_near`` (and its TOML key) gives the fit a two-grid field; a bad
+    value is refused by name; one as large as the crop is the one grid."""
+    from jaxhand.config import load_config
+    from jaxhand.fit import carve_and_field
+    _, f, _ = carve_and_field(scene[1], cams4, FitSettings(level=7, field_near=64))
+    assert (f.crop, f.near, f.far_cell) == (96, 64, 8.0)
+    _, f, _ = carve_and_field(scene[1], cams4, FitSettings(level=7, field_near=128))
+    assert (f.near, f.far_cell) == (96, 0.0)
+    for bad in (5, True, 64.0):
+        with pytest.raises(FitError, match="field_near"):
+            FitSettings(field_near=bad)
+    p = tmp_path / "near.toml"
+    p.write_text("[fit]\nlevel = 8\nfield_near = 128\n")
+    assert load_config(p).fit.field_near == 128
+
+
 def test_config_nested_arrays_and_unknown_keys(tmp_path):
     """TOML arrays of arrays (start pairs) become hashable tuples (the settings are static
     in jax.jit); a misspelt key is refused with the closest valid one."""

@@ -63,7 +63,7 @@ def carve_and_field(masks, cameras: Sequence[Camera], settings: FitSettings, *, 
     already with the settings' level and workspace (the view check's), used instead."""
     vm, t_carve = carved if carved is not None else _timed_carve(masks, cameras, settings)
     t0 = time.perf_counter()
-    field = build_field(vm, level=settings.field_level, center=center)
+    field = build_field(vm, level=settings.field_level, center=center, near=settings.field_near)
     jax.block_until_ready(field)
     return vm, field, {"carve": t_carve, "field": elapsed_ms(t0)}
 

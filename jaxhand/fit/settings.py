@@ -241,7 +241,10 @@ class FitSettings:
     ``level``: the octree's finest level; ``center``/``size``: the workspace cube (mm);
     ``field_level``: the distance field's level (``None``: :func:`jaxhand.field.build_field`'s
     default, the octree's level up to 8, i.e. 2 mm cells for the 512 mm cube; a coarser
-    field is faster to build, see docs/fitting.md); ``side``: the hand's side, ``"right"``,
+    field is faster to build, see docs/fitting.md); ``field_near``: ``None`` (one grid) or
+    the cells a side of a two-grid field's near grid (:func:`jaxhand.field.build_field`'s
+    ``near``; ``jaxhand.field.NEAR_L8`` = 128 at level 8: its field in a quarter of the
+    time, at the same ``lm`` accuracy, the ``paper`` steps slower, docs/fitting.md); ``side``: the hand's side, ``"right"``,
     ``"left"``, ``"auto"`` (fit both and keep the one whose silhouettes agree better with
     the masks) or ``None`` (the model's own side: right for the default hand);
     ``check_views``: test the views' agreement before the fit
@@ -256,6 +259,7 @@ class FitSettings:
     center: tuple = (0.0, 0.0, 0.0)
     size: float = WORKSPACE_SIZE_MM
     field_level: int | None = None
+    field_near: int | None = None
     side: str | None = None
     check_views: bool = True
     drop_views: tuple = ()
@@ -276,6 +280,9 @@ class FitSettings:
             raise FitError(f"level must be in 1..9, got {self.level}")
         if self.field_level is not None and not (1 <= int(self.field_level) <= int(self.level)):
             raise FitError(f"field_level must be in 1..level ({self.level}), got {self.field_level}")
+        if self.field_near is not None and (isinstance(self.field_near, bool) or not isinstance(self.field_near, int)
+                                            or self.field_near < 10):
+            raise FitError(f"field_near must be None or a number of cells >= 10, got {self.field_near!r}")
 
 
 #: The largest ``TrackSettings.contour_stride`` (every 8th of the ``N_CONTOUR`` samples).
