@@ -76,7 +76,7 @@ def random_study(model, cams, level, n, seed=0, forearm=False, presets=None, tit
     if presets is None:
         methods = ("lm",) if forearm else ("paper", "lm")
         presets = {m: FitSettings(method=m, level=level) for m in methods}
-        if near:  # the same fits on a two-grid field, beside the one grid in this process
+        if near:  # the same fits with another field_near, beside the default in this process
             presets.update({f"{m}-near{near}": FitSettings(method=m, level=level, field_near=near) for m in methods})
     for method, fs in presets.items():
         m0 = render_silhouettes(model, P[0], cams, forearm=forearm)
@@ -166,7 +166,7 @@ def main():
     ap.add_argument("--search-n", type=int, default=12,
                     help="random poses for the smaller-search rows (0: skip them)")
     ap.add_argument("--field-near", type=int, default=None,
-                    help="also fit the random poses on a two-grid field of this near grid (FitSettings.field_near)")
+                    help="also fit the random poses with this FitSettings.field_near (e.g. 192: level 8 on one grid)")
     ap.add_argument("--out", default=None, help="write the figures as JSON here")
     a = ap.parse_args()
     levels = [int(x) for x in a.levels.split(",")]

@@ -9,8 +9,8 @@ Measured here (median after a warm-up; the warm-up, i.e. tracing + compilation o
 from the cache, is reported apart in the last column):
 
 * carve at level 7 (``jaxhand.carve.carve``), 4 views, silhouettes given;
-* the distance field at level 7 and 8 (``jaxhand.field.build_field``, centred on the hand), and level 8
-  as a two-grid field (``near=NEAR_L8``: 128 cells at 2 mm, the crop at 4 mm), alternated with the one grid;
+* the distance field at level 7 and 8 (``jaxhand.field.build_field``, centred on the hand; level 8's
+  default holds 128 cells at 2 mm and the crop at 4 mm), alternated with level 8 on one grid (``near=192``);
 * one residual-and-Jacobian evaluation of the ``lm`` objective (the jitted
   ``residuals_and_jacobian``) and one LM step: the compiled solve (``solve_jit``) run for
   ``1`` and ``1 + K`` steps from the same start, ``(t(1 + K) - t(1)) / K``;
@@ -42,7 +42,7 @@ import numpy as np
 
 from jaxhand.carve import carve
 from jaxhand.carve.dense import carve_dense
-from jaxhand.field import NEAR_L8, build_field
+from jaxhand.field import build_field
 from jaxhand.fit import FitSettings, fit_frame, make_coverage
 from jaxhand.fit.api import hand_centre
 from jaxhand.fit.lm import curl_start, fit_lm, solve_jit, solve_length
@@ -59,7 +59,7 @@ TARGETS = {
     "dense carve L7 (peer)": (None, "-"),
     "field L7": (3.0, "-"),
     "field L8": (15.0, "77"),
-    "field L8, two grids": (15.0, "77"),
+    "field L8, one grid (peer)": (None, "77"),
     "residuals + Jacobian": (None, "1.4"),
     "LM step": (0.6, "2.2"),
     "cold frame (fit_frame)": (50.0, "264"),
@@ -122,8 +122,8 @@ def main(argv=None) -> int:
     c = hand_centre(model, p0)
     rows["field L7"] = _timed(lambda: build_field(vm7, level=7, center=c).sdf, a.repeat)
     l8 = _alternated([lambda: build_field(vm8, center=c).sdf,
-                      lambda: build_field(vm8, center=c, near=NEAR_L8).sdf], a.repeat)
-    rows["field L8"], rows["field L8, two grids"] = l8
+                      lambda: build_field(vm8, center=c, near=192).sdf], a.repeat)
+    rows["field L8"], rows["field L8, one grid (peer)"] = l8
 
     field = build_field(vm7, center=c)
     cov = make_coverage(masks, cams, fs.center)

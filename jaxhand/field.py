@@ -13,9 +13,9 @@ the model, holding
   outside (the clamp beyond) and ``max_inside`` mm inside (by default 1.5 cells: the
   depth any reading of the fitters depends on, see :func:`build_field`).
 
-A field may instead be held as a smaller near grid and the whole crop at twice the cell
-around it, blended over the near grid's outer cells (``near``, see :func:`build_field`:
-a quarter of level 8's build time). The transform (:mod:`jaxhand.edt`) is the exact
+A crop of more than 128 cells (level 8's 192) is held as a 128-cell near grid and the
+whole crop at twice the cell around it, blended over the near grid's outer cells
+(``near``, see :func:`build_field`: a quarter of the build time). The transform (:mod:`jaxhand.edt`) is the exact
 separable squared EDT, each pass limited to a window of ``max_dist`` mm: its cost follows
 the crop, not the 512 mm workspace. Everything is jittable: the fitter may build the
 field inside its own ``jax.jit``.
@@ -48,7 +48,7 @@ from .program_cache import cached_jit
 from .tracing import is_traced
 
 __all__ = ["Field", "build_field", "field_distance", "field_inside", "field_direction", "field_sample",
-           "field_value_and_grad", "default_crop", "NEAR_L8"]
+           "field_value_and_grad", "default_crop", "default_near", "NEAR_MAX"]
 
 
 class Field(eqx.Module):
@@ -105,25 +105,34 @@ def default_crop(cell: float, *, extent_mm: float = 384.0) -> int:
     return int(-(-math.ceil(extent_mm / cell) // 8) * 8)
 
 
-#: The near grid (cells a side) that makes level 8's default 192-cell crop a two-grid
-#: field (``build_field(..., near=NEAR_L8)``, ``FitSettings.field_near``): 256 mm at 2 mm.
-#: The transform's cost grows faster than its cells past it (the passes outgrow the
-#: caches): the 192-cell grid took 4-5x the time of a 128-cell one (docs/speed.md).
-NEAR_L8 = 128
+#: The largest near grid by default (cells a side; 256 mm at level 8's 2 mm): a larger
+#: crop (level 8's 192 cells) is held on two grids. The transform's cost grows faster than
+#: its cells past it (the passes outgrow the caches): at level 8 the 192-cell grid took
+#: 4-5x the time of a 128-cell one (docs/speed.md).
+NEAR_MAX = 128
 
 #: Cells (of the near grid) over which a two-grid field's value passes from the near grid
 #: to the far one, inward from the near grid's outermost cell centres.
 BLEND = 4
 
 
-def _grid(lists, centre, F, C, Wo, Wi, cell, max_dist, max_inside, pred):
+def default_near(crop: int, level: int) -> int:
+    """The default near grid (cells a side) of a ``crop`` at ``level``: the whole crop up
+    to :data:`NEAR_MAX` cells (one grid), else :data:`NEAR_MAX` (two grids; an odd crop or
+    level 1 keeps one)."""
+    return NEAR_MAX if crop > NEAR_MAX and crop % 2 == 0 and level >= 2 else crop
+
+
+def _grid(lists, centre, F, C, Wo, Wi, cell, max_dist, max_inside, pred, half=None):
     """One grid of ``C`` cells a side at level ``F`` centred on cell ``centre``: its
-    occupancy, signed distances (mm) and first cell ``o`` (level-F cells)."""
+    occupancy, signed distances (mm) and first cell ``o`` (level-F cells). Outside, the
+    distance to the nearest occupied centre less ``half`` (default half a cell)."""
     o = (centre - C // 2).astype(jnp.int32)
     occ = crop_occupancy(lists, o, F, C, pred)
     d_out = jnp.sqrt(_edt.sq_edt(occ, Wo, pred).astype(jnp.float32))
     d_in = jnp.sqrt(_edt.sq_edt(~occ, Wi, pred).astype(jnp.float32))
-    sdf = jnp.where(occ, -(d_in - 0.5) * cell, (d_out - 0.5) * cell)
+    half = 0.5 * cell if half is None else half
+    sdf = jnp.where(occ, -(d_in - 0.5) * cell, d_out * cell - half)
     return occ, jnp.clip(sdf, -max_inside, max_dist).astype(jnp.float32), o
 
 
@@ -153,8 +162,11 @@ def _field_core(vm: VoxelModel, center=None, *, F, C, N, Wo, Wi, Wf, max_dist, m
         far_sdf, far_occ, far_origin, o_ext = jnp.zeros((1, 1, 1), jnp.float32), jnp.zeros((1, 1, 1), bool), origin, o_N
         centroid = origin + _centroid_cells(occ) * cell
     else:  # the crop at the next coarser level, around the near grid
+        # Outside, less half a near cell (not half a far one): a far cell is occupied when
+        # any of its near cells is, so its faces lie up to a near cell outward of the near
+        # grid's surface; the far values then err by -1..+1.5 mm, not -2.5..0 (docs/carving.md).
         far_occ, far_sdf, o_far = _grid(lists, centre >> 1, F - 1, C // 2, Wf, 1, 2 * cell, max_dist, max_inside,
-                                        pred)
+                                        pred, half=0.5 * cell)
         far_origin = vm.origin + o_far.astype(jnp.float32) * (2 * cell)
         o_ext = 2 * o_far
         centroid = far_origin + _centroid_cells(far_occ) * (2 * cell)
@@ -220,15 +232,16 @@ def build_field(vm: VoxelModel, *, level: int | None = None, crop: int | None = 
     is exact under this clamp. The fits are therefore the same as with a deeper clamp
     (tested); the inside transform's windows are 1 cell instead of 4 (7 at level 8).
     Pass a larger ``max_inside`` for true depths inside the model.
-    ``near``: cells a side of the grid held at the field's resolution, at most (default:
-    the whole crop, one grid). A smaller ``near`` (:data:`NEAR_L8` = 128 at level 8, whose crop is
-    192) makes a two-grid field: the near grid, centred as the crop, and the whole crop at
-    twice the cell (``far_*``; the crop must be even). Sampling reads the near grid,
+    ``near``: cells a side of the grid held at the field's resolution, at most (default
+    :func:`default_near`: the whole crop up to 128 cells, i.e. one grid at level 7 and
+    coarser; 128 of level 8's 192). A ``near`` smaller than the crop makes a two-grid
+    field: the near grid, centred as the crop, and the whole crop at twice the cell
+    (``far_*``; the crop must be even; ``near=crop`` keeps one grid). Sampling reads the near grid,
     blended into the far one over its outer :data:`BLEND` cells, and the far grid beyond;
     each is the exact EDT of its own occupancy, so the values deeper than the blend are the
-    one-grid field's where the model lies in the near grid, and within one far cell of them
-    elsewhere. The level 8 build then takes about a quarter of the time, and a sampling of
-    a few thousand points twice as long (docs/speed.md has both, and what they do to the fits).
+    one-grid field's where the model lies in the near grid, and within about a far cell of
+    them elsewhere. The level 8 build takes about a quarter of the time, a sampling of a few
+    thousand points about twice as long (docs/speed.md has both, and the fits).
     ``center``: world point (mm) the crop is centred on (default: the centre of the
     model's bounding box). Give the hand's expected centre when the model holds more than
     the hand (a forearm entering from the border): the crop then stays on the hand, the
@@ -257,7 +270,7 @@ def build_field(vm: VoxelModel, *, level: int | None = None, crop: int | None = 
     C = default_crop(cell) if crop is None else int(crop)
     if C < 8:
         raise CarveError(f"build_field: crop must be >= 8 cells, got {crop}")
-    N = C if near is None else min(int(near), C)
+    N = default_near(C, F) if near is None else min(int(near), C)
     if N < C and (N < 2 * BLEND + 2 or C % 2 or F < 2):
         raise CarveError(f"build_field: a near grid must have >= {2 * BLEND + 2} cells a side, in an even crop at "
                          f"a level >= 2; got near={near}, crop={C}, level={F}")

@@ -246,11 +246,17 @@ def test_batched_and_level8_and_truncated():
         np.testing.assert_allclose(np.asarray(fb.sdf[b]), np.asarray(one.sdf))
     with pytest.raises(CarveError, match="several frames"):
         Fd.field_distance(fb, np.zeros((1, 3)))
+    fb2 = Fd.build_field(vb, near=32)  # two grids, batched: each frame's own
+    assert fb2.sdf.shape == (2, 32, 32, 32) and fb2.far_sdf.shape == (2, 24, 24, 24)
+    for b in range(2):
+        one = Fd.build_field(vb.frame(b), near=32)
+        for k in ("sdf", "far_sdf", "origin", "far_origin", "centroid"):
+            np.testing.assert_allclose(np.asarray(getattr(fb2, k)[b]), np.asarray(getattr(one, k)))
     # a level 8 model gives a 2 mm field by default; reduced to 4 mm, a cell is occupied
     # when any of its voxels is
     vm8 = C.carve(m1, cams, level=8)
     f8 = Fd.build_field(vm8)
-    assert f8.cell == pytest.approx(2.0) and f8.crop == 192 and f8.near == 192
+    assert f8.cell == pytest.approx(2.0) and f8.crop == 192 and f8.near == 128
     np.testing.assert_array_equal(np.asarray(f8.occ).sum(), vm8.occupancy().sum())
     f8 = Fd.build_field(vm8, level=7)
     assert f8.cell == pytest.approx(4.0)
@@ -271,13 +277,13 @@ def test_batched_and_level8_and_truncated():
 @pytest.fixture(scope="module")
 def fields8():
     """A level 8 model (a spread hand, 200 mm long: its ends 28 mm inside the near grid) and
-    its two-grid field (``near=NEAR_L8``) beside the default one-grid field of the same
-    crop and centre."""
+    its default two-grid field beside the one-grid field (``near=192``) of the same crop
+    and centre."""
     cams, masks, _ = small_masks(NAME)
     vm = C.carve(masks, cams, level=8)
     lo, hi = vm.bounds()
     c = ((lo + hi) / 2).astype(np.float32)
-    return vm, c, Fd.build_field(vm, center=c, near=Fd.NEAR_L8), Fd.build_field(vm, center=c)
+    return vm, c, Fd.build_field(vm, center=c), Fd.build_field(vm, center=c, near=192)
 
 
 def _near_depth(f, pts):
@@ -287,8 +293,9 @@ def _near_depth(f, pts):
 
 
 def test_level8_field_is_a_near_grid_and_the_crop_at_4mm(fields8):
-    """Level 8's two-grid field: a 128-cell near grid holding the exact EDT of its occupancy
-    (scipy), and the whole 192-cell crop at 4 mm (the level 7 field about the same centre).
+    """Level 8's default field: a 128-cell near grid holding the exact EDT of its occupancy
+    (scipy), and the whole 192-cell crop at 4 mm (the level 7 field about the same centre,
+    its outside values 1 mm larger).
     Sampled anywhere in the crop it equals the one-grid field deeper than ``BLEND`` cells in
     the near grid, is within one far cell of it elsewhere (where neither is clamped), and has
     the same inside test in the near grid (a superset beyond: 4 mm cells)."""
@@ -301,9 +308,13 @@ def test_level8_field_is_a_near_grid_and_the_crop_at_4mm(fields8):
     d_out = ndimage.distance_transform_edt(~occ) * two.cell - two.cell / 2
     within = ~occ & (d_out <= two.max_dist)
     np.testing.assert_allclose(sdf[within], d_out[within], atol=1e-3)
+    # the far grid: the level 7 field about the same centre, its outside values measured
+    # to half a near cell (1 mm) short of the nearest occupied centre instead of 2 mm
     f7 = Fd.build_field(vm, level=7, center=c, max_inside=two.max_inside)
-    np.testing.assert_array_equal(np.asarray(two.far_sdf), np.asarray(f7.sdf))
-    np.testing.assert_array_equal(np.asarray(two.far_occ), np.asarray(f7.occ))
+    s7, o7 = np.asarray(f7.sdf), np.asarray(f7.occ)
+    np.testing.assert_array_equal(np.asarray(two.far_occ), o7)
+    np.testing.assert_allclose(np.asarray(two.far_sdf), np.where(o7, s7, np.minimum(s7 + 1.0, two.max_dist)),
+                               atol=1e-4)
     np.testing.assert_allclose(np.asarray(two.far_origin), np.asarray(f7.origin))
     rng = np.random.default_rng(8)
     pts = (np.asarray(one.origin) + rng.random((60000, 3)) * one.crop * one.cell).astype(np.float32)

@@ -241,10 +241,10 @@ class FitSettings:
     ``level``: the octree's finest level; ``center``/``size``: the workspace cube (mm);
     ``field_level``: the distance field's level (``None``: :func:`jaxhand.field.build_field`'s
     default, the octree's level up to 8, i.e. 2 mm cells for the 512 mm cube; a coarser
-    field is faster to build, see docs/fitting.md); ``field_near``: ``None`` (one grid) or
-    the cells a side of a two-grid field's near grid (:func:`jaxhand.field.build_field`'s
-    ``near``; ``jaxhand.field.NEAR_L8`` = 128 at level 8: its field in a quarter of the
-    time, at the same ``lm`` accuracy, the ``paper`` steps slower, docs/fitting.md); ``side``: the hand's side, ``"right"``,
+    field is faster to build, see docs/fitting.md); ``field_near``: the cells a side of the
+    field's full-resolution grid, at most (:func:`jaxhand.field.build_field`'s ``near``;
+    ``None``: its default, 128 of level 8's 192 cells, the rest at 4 mm; 192 keeps level 8
+    on one grid, at ~4x the build time; docs/fitting.md); ``side``: the hand's side, ``"right"``,
     ``"left"``, ``"auto"`` (fit both and keep the one whose silhouettes agree better with
     the masks) or ``None`` (the model's own side: right for the default hand);
     ``check_views``: test the views' agreement before the fit
