@@ -15,9 +15,9 @@ the model, holding
 
 A crop of more than 128 cells (level 8's 192) is held as a 128-cell near grid and the
 whole crop at twice the cell around it, blended over the near grid's outer cells
-(``near``, see :func:`build_field`: a quarter of the build time). The transform (:mod:`jaxhand.edt`) is the exact
-separable squared EDT, each pass limited to a window of ``max_dist`` mm: its cost follows
-the crop, not the 512 mm workspace. Everything is jittable: the fitter may build the
+(``near``, see :func:`build_field`: a quarter of the build time). The transform
+(:mod:`jaxhand.edt`) is the exact separable squared EDT, each pass limited to a window of
+``max_dist`` mm: its cost follows the crop, not the 512 mm workspace. Everything is jittable: the fitter may build the
 field inside its own ``jax.jit``.
 
 Sampling (all jittable and differentiable in the points, cheap for a few thousand points):
@@ -164,7 +164,7 @@ def _field_core(vm: VoxelModel, center=None, *, F, C, N, Wo, Wi, Wf, max_dist, m
     else:  # the crop at the next coarser level, around the near grid
         # Outside, less half a near cell (not half a far one): a far cell is occupied when
         # any of its near cells is, so its faces lie up to a near cell outward of the near
-        # grid's surface; the far values then err by -1..+1.5 mm, not -2.5..0 (docs/carving.md).
+        # grid's surface; the far values then err by -1.5..+0.9 mm, not -2.5..0 (docs/carving.md).
         far_occ, far_sdf, o_far = _grid(lists, centre >> 1, F - 1, C // 2, Wf, 1, 2 * cell, max_dist, max_inside,
                                         pred, half=0.5 * cell)
         far_origin = vm.origin + o_far.astype(jnp.float32) * (2 * cell)
@@ -236,11 +236,12 @@ def build_field(vm: VoxelModel, *, level: int | None = None, crop: int | None = 
     :func:`default_near`: the whole crop up to 128 cells, i.e. one grid at level 7 and
     coarser; 128 of level 8's 192). A ``near`` smaller than the crop makes a two-grid
     field: the near grid, centred as the crop, and the whole crop at twice the cell
-    (``far_*``; the crop must be even; ``near=crop`` keeps one grid). Sampling reads the near grid,
-    blended into the far one over its outer :data:`BLEND` cells, and the far grid beyond;
-    each is the exact EDT of its own occupancy, so the values deeper than the blend are the
-    one-grid field's where the model lies in the near grid, and within about a far cell of
-    them elsewhere. The level 8 build takes about a quarter of the time, a sampling of a few
+    (``far_*``; the crop must be even; ``near=crop`` keeps one grid). Sampling reads the
+    near grid, blended into the far one over its outer :data:`BLEND` cells, and the far
+    grid beyond; each is the exact EDT of its own occupancy, so the values deeper than the
+    blend are the one-grid field's where the model lies in the near grid, and within about
+    a far cell of them elsewhere (the far grid's outside values are measured half a near
+    cell short of the nearest occupied centre, see docs/carving.md). The level 8 build takes about a quarter of the time, a sampling of a few
     thousand points about twice as long (docs/speed.md has both, and the fits).
     ``center``: world point (mm) the crop is centred on (default: the centre of the
     model's bounding box). Give the hand's expected centre when the model holds more than
