@@ -67,13 +67,31 @@ def test_out_is_a_file_or_unwritable(tmp_path, capture, capsys, no_work, monkeyp
     _refused(["--capture", str(capture), "--out", str(tmp_path / "ro")], capsys, "--out", "permission denied")
 
 
+def test_field_near_flag_reaches_the_fit(capture, monkeypatch):
+    """``--field-near`` sets ``FitSettings.field_near`` of the fit (the default: None)."""
+    seen = []
+
+    class Stop(Exception):
+        pass
+
+    def spy(masks, cams, start, fs, **kw):
+        seen.append(fs.field_near)
+        raise Stop
+
+    monkeypatch.setattr(cli, "fit_frame", spy)
+    for extra, want in ((["--field-near", "192"], 192), ([], None)):
+        with pytest.raises(Stop):
+            cli.main(["--capture", str(capture), "--quiet"] + extra)
+        assert seen[-1] == want
+
+
 def test_init_frames_and_numeric_flags(tmp_path, capture, capsys, no_work):
     init = tmp_path / "init.json"
     init.write_text("[1, 2, 3]")
     _refused(["--capture", str(capture), "--init", str(init)], capsys, "--init", "JSON object", "list")
     _refused(["--capture", str(capture), "--frames", "a:b"], capsys, "--frames 'a:b'", "whole numbers")
     _refused(["--capture", str(capture), "--frames", "5:9"], capsys, "selects no frame", "1 frame(s)")
-    for flag in ("--level", "--iterations", "--field-level"):
+    for flag in ("--level", "--iterations", "--field-level", "--field-near"):
         _refused(["--capture", str(capture), flag, "0"], capsys, f"{flag} 0: must be")
     _refused(["--capture", str(capture), "--level", "6", "--field-level", "7"], capsys, "finer than --level")
     _refused(["--capture", str(capture), "--track", "--contour-stride", "0"], capsys, "--contour-stride 0: must be")

@@ -53,7 +53,10 @@ def _parse(argv):
     ap.add_argument("--level", type=int, default=None, help="octree level (default 7: 4 mm voxels)")
     ap.add_argument("--field-level", type=int, default=None,
                     help="distance field level (default: the octree level, at most 8 = 2 mm cells; "
-                    "7 builds a level 8 model's field ~13x faster at 4 mm)")
+                    "7 builds a level 8 model's field ~3x faster at 4 mm)")
+    ap.add_argument("--field-near", type=int, default=None,
+                    help="cells a side of the field's full-resolution grid, at most (default 128: level 8's "
+                    "192-cell crop is a 128-cell near grid and the crop at 4 mm; 192 keeps one grid, ~3x slower)")
     ap.add_argument("--config", default=None, help="a TOML config (configs/default.toml is the default)")
     ap.add_argument("--capture", default=None, help="capture folder (masks or blue-board colour images); "
                     "omitted: the built-in default scene")
@@ -133,7 +136,7 @@ def _check_flags(args):
     compile or a fit) starts: 0 is an error where it is not a valid value, never "not
     given"."""
     for flag, v, lo, hi in (("--level", args.level, 1, 9), ("--field-level", args.field_level, 1, 9),
-                            ("--iterations", args.iterations, 1, None)):
+                            ("--iterations", args.iterations, 1, None), ("--field-near", args.field_near, 10, None)):
         if v is not None and (v < lo or (hi is not None and v > hi)):
             raise JaxhandError(f"{flag} {v}: must be {lo}..{hi}" if hi else f"{flag} {v}: must be >= {lo}")
     if args.level is not None and args.field_level is not None and args.field_level > args.level:
@@ -210,6 +213,8 @@ def _fit_settings(args, fs):
         fs = dataclasses.replace(fs, level=args.level)
     if args.field_level is not None:
         fs = dataclasses.replace(fs, field_level=args.field_level)
+    if args.field_near is not None:
+        fs = dataclasses.replace(fs, field_near=args.field_near)
     if args.objective:
         fs = dataclasses.replace(fs, lm=dataclasses.replace(fs.lm, objective=args.objective))
     if args.iterations is not None:
