@@ -31,7 +31,7 @@ import jax.numpy as jnp
 from .compile_cache import switched_off
 from .tracing import any_traced
 
-__all__ = ["FITTER_OPTIONS", "jit_kwargs", "lazy_jit", "top_level_jit"]
+__all__ = ["FITTER_OPTIONS", "jit_kwargs", "lazy_jit", "top_level_jit", "materialise"]
 
 FITTER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 
@@ -89,3 +89,15 @@ def top_level_jit(fun=None, *, options: dict = FITTER_OPTIONS, **jit_kw):
     call.lower = lambda *a, **k: eager()[0].lower(*a, **k)
     call.trace = lambda *a, **k: eager()[0].trace(*a, **k)
     return call
+
+
+def materialise(pred, f, *args):
+    """``f(*args)`` computed into buffers of its own: the branch of a conditional is a
+    fusion boundary, and ``pred`` is true at run time but unknown to the compiler (e.g.
+    ``origin[0] == origin[0]`` of a finite origin; the other branch gives zeros). XLA's CPU
+    backend otherwise fuses cheap-looking producers into each consumer and recomputes them
+    per element there: the carve's projection for each of four look-ups, a distance
+    transform pass's 2 W + 1 shifted reads, the field's sampling for each of 21 bones. An
+    optimization barrier does not serve: it is removed before fusion on the CPU."""
+    zeros = lambda *a: jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(f, *a))  # noqa: E731
+    return jax.lax.cond(pred, f, zeros, *args)

@@ -12,16 +12,11 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-__all__ = ["BIG", "sq_edt", "materialise"]
+from .cpu_options import materialise
+
+__all__ = ["BIG", "sq_edt"]
 
 BIG = 30000  # "no site within the window" in the int16 squared distances
-
-
-def materialise(pred, f, x):
-    # A conditional's branch is a fusion boundary (``pred`` is true at run time but unknown
-    # to the compiler): without it XLA fuses, e.g., the next pass's 2 W + 1 shifted reads
-    # into this pass's and recomputes it (2 W + 1)**2 times.
-    return jax.lax.cond(pred, f, lambda x: jax.tree.map(jnp.zeros_like, jax.eval_shape(f, x)), x)
 
 
 def _fill(g, axis, n, fill):

@@ -11,7 +11,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from ..edt import materialise
+from ..cpu_options import materialise
 from .voxels import BLACK, CHILD_BITS as _CHILD_BITS, GRAY, VoxelModel, unpack_codes as _unpack
 
 __all__ = ["occupied_lists", "occupied_bounds", "crop_occupancy"]

@@ -39,6 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..cpu_options import materialise
 from ..geometry import distort
 from .voxels import BLACK, CHILD_BITS, GRAY, UNUSED, WHITE, unpack_codes
 
@@ -70,15 +71,6 @@ def pixel_bounds_np(umin, umax, vmin, vmax, pad, H, W):
     y0 = np.clip(np.floor(vmin - pad + 0.5), 0, H).astype(np.int64)
     y1 = np.clip(np.floor(vmax + pad + 0.5) + 1, 0, H).astype(np.int64)
     return x0, x1, y0, y1
-
-
-def _materialise(pred, f, *args):
-    """``f(*args)`` computed into buffers of its own. XLA CPU fuses cheap-looking producers
-    into every gather that reads them, re-evaluating (scalar, per gathered element) the
-    whole projection for each of the four look-ups; the branch of a conditional is a fusion
-    boundary. ``pred`` is always true at run time but unknown to the compiler."""
-    zeros = lambda *a: jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), jax.eval_shape(f, *a))
-    return jax.lax.cond(pred, f, zeros, *args)
 
 
 def _rect_bounds(umin, umax, vmin, vmax, front, pad, H, W):
@@ -133,8 +125,8 @@ def classify_children(parent_xyz, h, origin, cams, pad, sat_flat, H, W, pred):
     minimum corner (mm); ``cams``: ``(K (N, 3, 3), dist (N, 5) or None, R (N, 3, 3),
     t (N, 3))`` float32; ``pad`` ``(N, 1)`` or ``(N, P)`` px; ``sat_flat``: the N
     ``(H + 1, W + 1)`` summed-area tables, flattened; ``pred``: a traced true (see
-    ``_materialise``). The 3x3x3 corners of the children are projected once and each
-    child's rectangle is the min/max over its 8. Arrays keep the octant axis minor
+    ``jaxhand.cpu_options.materialise``). The 3x3x3 corners of the children are projected
+    once and each child's rectangle is the min/max over its 8. Arrays keep the octant axis minor
     (contiguous), so every step is a vectorised loop over octants."""
     K, dist, R, t = cams
     k3 = jnp.arange(3, dtype=jnp.int32)[:, None]
@@ -165,7 +157,7 @@ def classify_children(parent_xyz, h, origin, cams, pad, sat_flat, H, W, pred):
         return _rect_bounds(_window(u, jnp.minimum), _window(u, jnp.maximum), _window(v, jnp.minimum),
                             _window(v, jnp.maximum), zmin > NEAR_MM, pad[:, None, :], H, W)
 
-    return _rect_colour(_materialise(pred, bounds, zmin, pad), sat_flat, H, W)
+    return _rect_colour(materialise(pred, bounds, zmin, pad), sat_flat, H, W)
 
 
 def classify_level(parents, n_par, h, origin, cams, pad, sat_flat, H, W, pred, chunk=None):

@@ -30,10 +30,9 @@ import math
 import jax
 import jax.numpy as jnp
 
-from ..cpu_options import top_level_jit
+from ..cpu_options import materialise, top_level_jit
 from ..errors import FitError
 from ..field import Field, field_direction, field_inside
-from ..edt import materialise
 from ..hand import HandModel, forward_kinematics, skin
 from ..hand.model import blend_vertices, dof_frames
 from .penalty import outside_distance
@@ -104,8 +103,7 @@ def paper_step(model: HandModel, field: Field, pose, settings: PaperSettings):
     f = jnp.where(inside[:, None], 0.0, f)
     # The forces computed once, into a buffer: fused into the torque's (bones, V, 3) cross
     # products, XLA's CPU emitters recomputed the field's sampling per bone (3x the step's
-    # time on a two-grid field; docs/speed.md). A conditional is the boundary (an
-    # optimization barrier is removed before fusion on the CPU); its predicate is true.
+    # time on a two-grid field; docs/speed.md).
     f = materialise(field.origin[0] == field.origin[0], lambda f: f, f)
     T = literal_torque(model, pose, f)
     step = math.radians(settings.step_deg)
