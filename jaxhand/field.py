@@ -17,8 +17,8 @@ A crop of more than 128 cells (level 8's 192) is held as a 128-cell near grid an
 whole crop at twice the cell around it, blended over the near grid's outer cells
 (``near``, see :func:`build_field`: a quarter of the build time). The transform
 (:mod:`jaxhand.edt`) is the exact separable squared EDT, each pass limited to a window of
-``max_dist`` mm: its cost follows the crop, not the 512 mm workspace. Everything is jittable: the fitter may build the
-field inside its own ``jax.jit``.
+``max_dist`` mm: its cost follows the crop, not the 512 mm workspace. Everything is
+jittable: the fitter may build the field inside its own ``jax.jit``.
 
 Sampling (all jittable and differentiable in the points, cheap for a few thousand points):
 :func:`field_distance` (trilinear; 0 inside unless ``signed``), :func:`field_inside` (the
@@ -48,7 +48,7 @@ from .program_cache import cached_jit
 from .tracing import is_traced
 
 __all__ = ["Field", "build_field", "field_distance", "field_inside", "field_direction", "field_sample",
-           "field_value_and_grad", "default_crop", "default_near", "NEAR_MAX"]
+           "field_value_and_grad", "default_crop", "default_near", "NEAR_MAX", "MIN_NEAR"]
 
 
 class Field(eqx.Module):
@@ -115,6 +115,9 @@ NEAR_MAX = 128
 #: to the far one, inward from the near grid's outermost cell centres.
 BLEND = 4
 
+#: The smallest near grid (cells a side): a blend on each side and a cell between.
+MIN_NEAR = 2 * BLEND + 2
+
 
 def default_near(crop: int, level: int) -> int:
     """The default near grid (cells a side) of a ``crop`` at ``level``: the whole crop up
@@ -123,14 +126,24 @@ def default_near(crop: int, level: int) -> int:
     return NEAR_MAX if crop > NEAR_MAX and crop % 2 == 0 and level >= 2 else crop
 
 
-def _grid(lists, centre, F, C, Wo, Wi, cell, max_dist, max_inside, pred, half=None):
-    """One grid of ``C`` cells a side at level ``F`` centred on cell ``centre``: its
-    occupancy, signed distances (mm) and first cell ``o`` (level-F cells). Outside, the
-    distance to the nearest occupied centre less ``half`` (default half a cell)."""
+def _window(clamp_mm: float, cell: float) -> int:
+    """The transform's window (cells) for a clamp of ``clamp_mm``: a value is clamped once
+    its distance ``d`` (cells, centre to centre) reaches ``m = clamp / cell + 0.5``, and a
+    window of ``W`` is exact for every ``d < W + 1`` (the nearest site of such a cell lies
+    within ``W`` on every axis) and never below the truth beyond, so ``W = ceil(m) - 1``
+    gives the same field as any wider window (the inside's default: one cell)."""
+    return max(1, int(math.ceil(clamp_mm / cell + 0.5)) - 1)
+
+
+def _grid(lists, centre, F, C, cell, max_dist, max_inside, pred, half=None):
+    """One grid of ``C`` cells a side at level ``F`` (cells of ``cell`` mm) centred on cell
+    ``centre``: its occupancy, signed distances (mm, each transform's window that of its
+    clamp, :func:`_window`) and first cell ``o`` (level-F cells). Outside, the distance to
+    the nearest occupied centre less ``half`` (default half a cell)."""
     o = (centre - C // 2).astype(jnp.int32)
     occ = crop_occupancy(lists, o, F, C, pred)
-    d_out = jnp.sqrt(_edt.sq_edt(occ, Wo, pred).astype(jnp.float32))
-    d_in = jnp.sqrt(_edt.sq_edt(~occ, Wi, pred).astype(jnp.float32))
+    d_out = jnp.sqrt(_edt.sq_edt(occ, _window(max_dist, cell), pred).astype(jnp.float32))
+    d_in = jnp.sqrt(_edt.sq_edt(~occ, _window(max_inside, cell), pred).astype(jnp.float32))
     half = 0.5 * cell if half is None else half
     sdf = jnp.where(occ, -(d_in - 0.5) * cell, d_out * cell - half)
     return occ, jnp.clip(sdf, -max_inside, max_dist).astype(jnp.float32), o
@@ -148,7 +161,7 @@ def _centroid_cells(occ):
     return jnp.where(n > 0, jnp.stack([cx, cy, cz]) / jnp.maximum(n, 1.0), C / 2.0)
 
 
-def _field_core(vm: VoxelModel, center=None, *, F, C, N, Wo, Wi, Wf, max_dist, max_inside):
+def _field_core(vm: VoxelModel, center=None, *, F, C, N, max_dist, max_inside):
     cell = vm.size / 2 ** F
     lists = occupied_lists(vm)
     lo, hi, any_occ = occupied_bounds(lists, F)
@@ -156,7 +169,7 @@ def _field_core(vm: VoxelModel, center=None, *, F, C, N, Wo, Wi, Wf, max_dist, m
     if center is not None:  # the caller knows where the hand is (e.g. a forearm runs off)
         centre = jnp.floor((center - vm.origin) / cell).astype(jnp.int32)
     pred = vm.origin[0] == vm.origin[0]  # true at run time (finite origin), unknown to XLA
-    occ, sdf, o_N = _grid(lists, centre, F, N, Wo, Wi, cell, max_dist, max_inside, pred)
+    occ, sdf, o_N = _grid(lists, centre, F, N, cell, max_dist, max_inside, pred)
     origin = vm.origin + o_N.astype(jnp.float32) * cell
     if N == C:  # one grid: the near grid is the whole crop
         far_sdf, far_occ, far_origin, o_ext = jnp.zeros((1, 1, 1), jnp.float32), jnp.zeros((1, 1, 1), bool), origin, o_N
@@ -165,8 +178,8 @@ def _field_core(vm: VoxelModel, center=None, *, F, C, N, Wo, Wi, Wf, max_dist, m
         # Outside, less half a near cell (not half a far one): a far cell is occupied when
         # any of its near cells is, so its faces lie up to a near cell outward of the near
         # grid's surface; the far values then err by -1.5..+0.9 mm, not -2.5..0 (docs/carving.md).
-        far_occ, far_sdf, o_far = _grid(lists, centre >> 1, F - 1, C // 2, Wf, 1, 2 * cell, max_dist, max_inside,
-                                        pred, half=0.5 * cell)
+        far_occ, far_sdf, o_far = _grid(lists, centre >> 1, F - 1, C // 2, 2 * cell, max_dist, max_inside, pred,
+                                        half=0.5 * cell)
         far_origin = vm.origin + o_far.astype(jnp.float32) * (2 * cell)
         o_ext = 2 * o_far
         centroid = far_origin + _centroid_cells(far_occ) * (2 * cell)
@@ -186,14 +199,14 @@ def _field_any(vm, center=None, **kw):
     return core(vm, center)
 
 
-_STATIC = ("F", "C", "N", "Wo", "Wi", "Wf", "max_dist", "max_inside")
+_STATIC = ("F", "C", "N", "max_dist", "max_inside")
 _ARRAYS = ("sdf", "occ", "origin", "centroid", "truncated", "empty", "far_sdf", "far_occ", "far_origin")
 
 
-def _field_arrays(vm, center, F, C, N, Wo, Wi, Wf, max_dist, max_inside):
+def _field_arrays(vm, center, F, C, N, max_dist, max_inside):
     """:func:`_field_any`'s field as its arrays (the program store keeps tuples of arrays;
     the static fields come back from the arguments)."""
-    f = _field_any(vm, center, F=F, C=C, N=N, Wo=Wo, Wi=Wi, Wf=Wf, max_dist=max_dist, max_inside=max_inside)
+    f = _field_any(vm, center, F=F, C=C, N=N, max_dist=max_dist, max_inside=max_inside)
     return tuple(getattr(f, k) for k in _ARRAYS)
 
 
@@ -201,15 +214,6 @@ def _field_arrays(vm, center, F, C, N, Wo, Wi, Wf, max_dist, max_inside):
 #: process skips its tracing and lowering (~0.45 s of the README command's second run).
 #: XLA's default options (the classic emitters ran it ~2x slower).
 _field_stored = cached_jit(_field_arrays, static_argnames=_STATIC)
-
-
-def _window(clamp_mm: float, cell: float) -> int:
-    """The transform's window (cells) for a clamp of ``clamp_mm``: a value is clamped once
-    its distance ``d`` (cells, centre to centre) reaches ``m = clamp / cell + 0.5``, and a
-    window of ``W`` is exact for every ``d < W + 1`` (the nearest site of such a cell lies
-    within ``W`` on every axis) and never below the truth beyond, so ``W = ceil(m) - 1``
-    gives the same field as any wider window (the inside's default: one cell)."""
-    return max(1, int(math.ceil(clamp_mm / cell + 0.5)) - 1)
 
 
 def build_field(vm: VoxelModel, *, level: int | None = None, crop: int | None = None,
@@ -241,8 +245,9 @@ def build_field(vm: VoxelModel, *, level: int | None = None, crop: int | None = 
     grid beyond; each is the exact EDT of its own occupancy, so the values deeper than the
     blend are the one-grid field's where the model lies in the near grid, and within about
     a far cell of them elsewhere (the far grid's outside values are measured half a near
-    cell short of the nearest occupied centre, see docs/carving.md). The level 8 build takes about a quarter of the time, a sampling of a few
-    thousand points about twice as long (docs/speed.md has both, and the fits).
+    cell short of the nearest occupied centre, see docs/carving.md). The level 8 build
+    takes about a quarter of the time, a sampling of a few thousand points about twice as
+    long (docs/speed.md has both, and the fits).
     ``center``: world point (mm) the crop is centred on (default: the centre of the
     model's bounding box). Give the hand's expected centre when the model holds more than
     the hand (a forearm entering from the border): the crop then stays on the hand, the
@@ -272,11 +277,10 @@ def build_field(vm: VoxelModel, *, level: int | None = None, crop: int | None = 
     if C < 8:
         raise CarveError(f"build_field: crop must be >= 8 cells, got {crop}")
     N = default_near(C, F) if near is None else min(int(near), C)
-    if N < C and (N < 2 * BLEND + 2 or C % 2 or F < 2):
-        raise CarveError(f"build_field: a near grid must have >= {2 * BLEND + 2} cells a side, in an even crop at "
+    if N < C and (N < MIN_NEAR or C % 2 or F < 2):
+        raise CarveError(f"build_field: a near grid must have >= {MIN_NEAR} cells a side, in an even crop at "
                          f"a level >= 2; got near={near}, crop={C}, level={F}")
-    kw = dict(F=F, C=C, N=N, Wo=_window(max_dist, cell), Wi=_window(max_inside, cell),
-              Wf=_window(max_dist, 2 * cell), max_dist=float(max_dist), max_inside=float(max_inside))
+    kw = dict(F=F, C=C, N=N, max_dist=float(max_dist), max_inside=float(max_inside))
     if center is not None:
         # Checked in NumPy where it is concrete (eager jnp operations are a dispatch each).
         center = jnp.asarray(center, jnp.float32) if is_traced(center) else np.asarray(center, np.float32)
@@ -360,13 +364,13 @@ def field_value_and_grad(field: Field, pts):
     ``lm`` residuals' explicit Jacobian uses it); the gradient equals ``jax.grad`` of
     ``field_distance(..., signed=True)``."""
     q = (pts - field.origin) / field.cell - 0.5  # cell-centre coordinates
-    if not field.far_cell:
-        val, grad = _trilinear(field.sdf, q)
-        return val, grad / field.cell
-    w, dw = _near_weight(field, q)
     val, grad = _trilinear(field.sdf, q)
+    grad = grad / field.cell
+    if not field.far_cell:
+        return val, grad
+    w, dw = _near_weight(field, q)
     vf, gf = _trilinear(field.far_sdf, (pts - field.far_origin) / field.far_cell - 0.5)
-    grad, gf = grad / field.cell, gf / field.far_cell
+    gf = gf / field.far_cell
     return vf + w * (val - vf), gf + w[..., None] * (grad - gf) + (val - vf)[..., None] * dw
 
 

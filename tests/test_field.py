@@ -316,6 +316,11 @@ def test_level8_field_is_a_near_grid_and_the_crop_at_4mm(fields8):
     np.testing.assert_allclose(np.asarray(two.far_sdf), np.where(o7, s7, np.minimum(s7 + 1.0, two.max_dist)),
                                atol=1e-4)
     np.testing.assert_allclose(np.asarray(two.far_origin), np.asarray(f7.origin))
+    # a deeper inside clamp reaches the far grid too (its inside transform's window is its own)
+    deep, deep7 = Fd.build_field(vm, center=c, max_inside=12.0), Fd.build_field(vm, level=7, center=c, max_inside=12.0)
+    o7 = np.asarray(deep7.occ)
+    np.testing.assert_allclose(np.asarray(deep.far_sdf)[o7], np.asarray(deep7.sdf)[o7], atol=1e-4)
+    assert np.asarray(deep7.sdf)[o7].min() < -8.0  # the model has far cells deeper than the default clamp
     rng = np.random.default_rng(8)
     pts = (np.asarray(one.origin) + rng.random((60000, 3)) * one.crop * one.cell).astype(np.float32)
     v1 = np.asarray(Fd.field_distance(one, pts, signed=True))

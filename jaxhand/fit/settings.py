@@ -18,6 +18,7 @@ import dataclasses
 
 from ..camera import WORKSPACE_SIZE_MM
 from ..errors import FitError
+from ..field import MIN_NEAR
 
 __all__ = ["METHODS", "OBJECTIVES", "FORCES", "SEGMENT_MODES", "SIDES", "MAX_CONTOUR_STRIDE", "needs_coverage",
            "PaperSettings", "LMSettings", "InitSettings", "QualityThresholds", "FitSettings", "TrackSettings",
@@ -281,8 +282,8 @@ class FitSettings:
         if self.field_level is not None and not (1 <= int(self.field_level) <= int(self.level)):
             raise FitError(f"field_level must be in 1..level ({self.level}), got {self.field_level}")
         if self.field_near is not None and (isinstance(self.field_near, bool) or not isinstance(self.field_near, int)
-                                            or self.field_near < 10):
-            raise FitError(f"field_near must be None or a number of cells >= 10, got {self.field_near!r}")
+                                            or self.field_near < MIN_NEAR):
+            raise FitError(f"field_near must be None or a number of cells >= {MIN_NEAR}, got {self.field_near!r}")
 
 
 #: The largest ``TrackSettings.contour_stride`` (every 8th of the ``N_CONTOUR`` samples).
