@@ -256,7 +256,8 @@ def test_result_errors_use_the_truths_own_fingertips(hand, capsys):
     from jaxhand.fit.report import error_summary
     line = error_summary([{"frame": "a", "errors": e}, {"frame": "b", "errors": drawn}, {"frame": "c"}])
     assert line.startswith("errors over 2 frame(s): joints mean") and "largest 25.0 mm (a, little" in line
-    assert "against the truth's fingertips / the truth's pose drawn by the model" in line and error_summary([{"frame": "c"}]) is None
+    assert "against the truth's fingertips / the truth's pose drawn by the model" in line
+    assert error_summary([{"frame": "c"}]) is None
 
 
 def test_cli_capture_and_errors(tmp_path, capsys):

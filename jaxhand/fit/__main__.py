@@ -137,7 +137,8 @@ def _check_flags(args):
     compile or a fit) starts: 0 is an error where it is not a valid value, never "not
     given"."""
     for flag, v, lo, hi in (("--level", args.level, 1, 9), ("--field-level", args.field_level, 1, 9),
-                            ("--iterations", args.iterations, 1, None), ("--field-near", args.field_near, MIN_NEAR, None)):
+                            ("--iterations", args.iterations, 1, None),
+                            ("--field-near", args.field_near, MIN_NEAR, None)):
         if v is not None and (v < lo or (hi is not None and v > hi)):
             raise JaxhandError(f"{flag} {v}: must be {lo}..{hi}" if hi else f"{flag} {v}: must be >= {lo}")
     if args.level is not None and args.field_level is not None and args.field_level > args.level:

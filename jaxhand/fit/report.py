@@ -79,7 +79,7 @@ def errors(model, res, truth: Truth, tips) -> dict:
         tips = tips[[TIP_NAMES.index(n) for n in names]]
     else:  # the truth's fingertips from the program that gave the fit's
         names = list(TIP_NAMES)
-        true_tips, ref = np.asarray(tips_and_joints(model, f32(truth.pose))[0], np.float64), "truth pose, drawn"
+        true_tips, ref = np.asarray(tips_and_joints(model, f32(truth.pose))[0], np.float64), _DRAWN
     e = np.linalg.norm(tips - true_tips, axis=-1)
     out.update(fingertips_mm=float(e.mean()), fingertips_max_mm=float(e.max()),
                per_tip_mm={n: round(float(v), 3) for n, v in zip(names, e)}, fingertips_against=ref)
@@ -110,8 +110,9 @@ def print_row(d):
     print(s)
 
 
-_MEASURED = "truth fingertips"  # ``fingertips_against``: the truth's own; else "truth pose, drawn"
-_AGAINST = {_MEASURED: "the truth's fingertips", "truth pose, drawn": "the truth's pose drawn by the model"}
+# ``fingertips_against``: the truth's own fingertips, or its pose drawn by the fitted model
+_MEASURED, _DRAWN = "truth fingertips", "truth pose, drawn"
+_AGAINST = {_MEASURED: "the truth's fingertips", _DRAWN: "the truth's pose drawn by the model"}
 
 
 def _farthest(e) -> str:
