@@ -51,10 +51,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..camera import Camera, project
+from ..cpu_options import FITTER_OPTIONS
 from ..errors import FitError
 from ..hand import FINGERS, N_DOF, HandModel, default_hand, skin
 from ..hand.profile import LENGTH_BONES, N_LENGTH, THUMB_AXES, HandProfile, ShapeParams, hand_dims, reshape
 from ..parallel import thread_map
+from ..program_cache import cached_jit
 from .api import fit_frame, hands_for
 from .init import locate
 from .coverage import contour_samples, mm_per_px, outside_distance_image, stack_cameras
@@ -281,7 +283,7 @@ def _residuals(y, args: _Args, *, free):
     return jnp.concatenate([r.reshape(-1), _shape_prior(theta, args)])
 
 
-@eqx.filter_jit
+@cached_jit(static_argnames=("free", "steps", "rtol", "atol"), cpu_options=FITTER_OPTIONS)
 def _joint_core(template, data, poses0, prior, theta0, G, mask, w, *, free, steps, rtol, atol):
     args = _Args(template, data, poses0, prior, G, mask, w)
     fn = functools.partial(_residuals, free=free)
