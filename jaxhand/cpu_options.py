@@ -2,22 +2,23 @@
 
 What it holds: :data:`FITTER_OPTIONS` (the fitters' programs: the LM solve and its rounds,
 the start hypotheses, the literal fit, the batched cores; and the small ones around them:
-the skinning for rendering, the crop centre, fingertips, a profile's reshape), :func:`jit_kwargs`, the
+the skinning for rendering, the crop centre, fingertips, a profile's reshape; the shape
+calibration's joint solve), :data:`VOXEL_OPTIONS` (the carving cores and the field build),
+:func:`jit_kwargs`, the
 ``jax.jit`` keyword arguments that give a set of options on the CPU backend and nothing
 elsewhere, or where this jaxlib refuses them (checked once per set on a tiny program), and
 :func:`lazy_jit` (such a ``jit`` made on first use) and
 :func:`top_level_jit`: JAX accepts compiler options on a top-level ``jit`` only, so a
 function that is also called inside other programs compiles with the options when it is
 called eagerly and traces plainly (inlined into its caller's program) otherwise.
-The carving cores' own set is ``jaxhand.carve.core.CPU_OPTIONS``;
 ``jaxhand.program_cache.cached_jit`` takes a set too (``cpu_options=``).
 
 Why the fitters compile with XLA's classic loop emitters (``xla_cpu_use_fusion_emitters``
 off), by measurement on the 2-core target (docs/speed.md, each against the other in one
 process): the LM programs compile 30-40 % faster, most of a first run's wait, and run 0-13 %
-slower a step; the literal fit compiles 40 % faster and runs 2.2x faster. The field build,
-which runs ~2x slower with them, keeps the default. Other backends (a GPU) compile as JAX
-does. ``JAXHAND_CPU_OPTIONS=off`` compiles every jaxhand program as JAX does (a long sweep
+slower a step; the literal fit compiles 40 % faster and runs 2.2x faster; the shape
+calibration's joint solve compiles ~25 % faster. The voxel stages add two options (below).
+Other backends (a GPU) compile as JAX does. ``JAXHAND_CPU_OPTIONS=off`` compiles every jaxhand program as JAX does (a long sweep
 or tracking run may prefer the LM's few percent; the carving cores then lose theirs).
 """
 
@@ -31,9 +32,17 @@ import jax.numpy as jnp
 from .compile_cache import switched_off
 from .tracing import any_traced
 
-__all__ = ["FITTER_OPTIONS", "jit_kwargs", "lazy_jit", "top_level_jit", "materialise"]
+__all__ = ["FITTER_OPTIONS", "VOXEL_OPTIONS", "jit_kwargs", "lazy_jit", "top_level_jit", "materialise"]
 
 FITTER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+
+VOXEL_OPTIONS = {**FITTER_OPTIONS, "xla_cpu_enable_fast_min_max": True, "xla_cpu_prefer_vector_width": 512}
+"""The carving cores' and the field build's options (measured on the 2-core target): the
+classic loop emitters vectorise the carve's corner-grid windows better than the fusion
+emitters (level 8 carve 5.4 -> 3.5 ms) and compile the field build 35-45 % faster (level 7
+~2.3 -> ~1.5 s, level 8 ~4.3 -> ~2.9 s) with the same values bit for bit and about the same
+run time (docs/speed.md); min/max need no NaN propagation (every value is finite); 512-bit
+vectors."""
 
 
 @functools.lru_cache(maxsize=8)

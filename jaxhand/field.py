@@ -43,6 +43,7 @@ import numpy as np
 from .carve import VoxelModel
 from .carve.crop import crop_occupancy, occupied_bounds, occupied_lists
 from . import edt as _edt
+from .cpu_options import VOXEL_OPTIONS
 from .errors import CarveError
 from .program_cache import cached_jit
 from .tracing import is_traced
@@ -218,8 +219,8 @@ def _field_arrays(vm, center, F, C, N, max_dist, max_inside):
 
 #: The eager field build, kept in the program store (:mod:`jaxhand.program_cache`): a second
 #: process skips its tracing and lowering (~0.45 s of the README command's second run).
-#: XLA's default options (the classic emitters ran it ~2x slower).
-_field_stored = cached_jit(_field_arrays, static_argnames=_STATIC)
+#: Compiled with the voxel stages' CPU options (:data:`jaxhand.cpu_options.VOXEL_OPTIONS`).
+_field_stored = cached_jit(_field_arrays, static_argnames=_STATIC, cpu_options=VOXEL_OPTIONS)
 
 
 def build_field(vm: VoxelModel, *, level: int | None = None, crop: int | None = None,

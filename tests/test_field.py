@@ -384,3 +384,26 @@ def test_empty_model_field():
     assert bool(f.empty)
     np.testing.assert_allclose(np.asarray(f.sdf), f.max_dist)
     assert not np.any(np.asarray(Fd.field_inside(f, np.zeros((3, 3)))))
+
+
+def test_the_fields_cpu_options_change_no_value():
+    """The field build compiles with the voxel stages' CPU options
+    (``jaxhand.cpu_options.VOXEL_OPTIONS``: classic emitters, min/max without NaN
+    propagation); built by a program compiled with XLA's default options instead, every
+    array of the field is the same bit for bit: one grid and two, the default inside clamp
+    and a deeper one."""
+    from jaxhand.cpu_options import VOXEL_OPTIONS, jit_kwargs
+    from jaxhand.program_cache import cached_jit
+
+    assert jit_kwargs(VOXEL_OPTIONS) == {"compiler_options": VOXEL_OPTIONS}
+    cams, m, _ = small_masks(NAME)
+    vm = C.carve(m, cams, level=6)
+    plain = cached_jit(Fd._field_arrays, static_argnames=Fd._STATIC)
+    for kw in ({}, {"near": 32}, {"max_inside": 12.0}):
+        a = Fd.build_field(vm, **kw)
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(Fd, "_field_stored", plain)
+            b = Fd.build_field(vm, **kw)
+        assert float(np.asarray(a.sdf).min()) < 0.0 < float(np.asarray(a.sdf).max())  # inside and outside
+        for k in Fd._ARRAYS:
+            assert np.array_equal(np.asarray(getattr(a, k)), np.asarray(getattr(b, k))), (kw, k)

@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..cpu_options import jit_kwargs
+from ..cpu_options import VOXEL_OPTIONS, jit_kwargs
 from ..program_cache import cached_jit
 from .capacity import HEAD_LEVELS
 from .octant import classify_children, classify_level
@@ -107,12 +107,8 @@ def carve_core(sat, K, dist, R, t, origin, pads, *, size, level, capacity, H, W,
     return vm, jnp.stack(ngray).astype(jnp.int32)
 
 
-CPU_OPTIONS = {"xla_cpu_use_fusion_emitters": False, "xla_cpu_enable_fast_min_max": True,
-               "xla_cpu_prefer_vector_width": 512}
-"""XLA CPU options for the carving cores (measured on the 2-core target: level 8 carve 5.4 ->
-3.5 ms): the classic loop emitters vectorise the corner-grid windows better than the new
-fusion emitters here; min/max need no NaN propagation (every value is finite); 512-bit
-vectors."""
+CPU_OPTIONS = VOXEL_OPTIONS
+"""XLA CPU options for the carving cores: :data:`jaxhand.cpu_options.VOXEL_OPTIONS`."""
 
 
 def jit_cpu(f):

@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..carve import carve, carve_batch
+from ..cpu_options import VOXEL_OPTIONS, top_level_jit
 from ..errors import JaxhandError
 from ..field import build_field
 from ..fit import FINGER_DOFS, fit_batch, hand_centre, needs_coverage
@@ -158,7 +159,7 @@ class FrameFields:
         return jax.tree.map(lambda x: x[ix], self.batched)
 
 
-_field_batch = jax.jit(jax.vmap(lambda vm, c: build_field(vm, center=c)))
+_field_batch = top_level_jit(jax.vmap(lambda vm, c: build_field(vm, center=c)), options=VOXEL_OPTIONS)
 
 
 def hand_centres(model, poses) -> list:
