@@ -2,8 +2,8 @@
 
 What it holds: :data:`FITTER_OPTIONS` (the fitters' programs: the LM solve and its rounds,
 the start hypotheses, the literal fit, the batched cores; and the small ones around them:
-the skinning for rendering, the crop centre, fingertips, a profile's reshape; the shape
-calibration's joint solve), :data:`VOXEL_OPTIONS` (the carving cores and the field build),
+the skinning for rendering, the crop centre, fingertips, a profile's reshape),
+:data:`VOXEL_OPTIONS` (the carving cores and the field build),
 :func:`jit_kwargs`, the
 ``jax.jit`` keyword arguments that give a set of options on the CPU backend and nothing
 elsewhere, or where this jaxlib refuses them (checked once per set on a tiny program), and
@@ -16,8 +16,11 @@ called eagerly and traces plainly (inlined into its caller's program) otherwise.
 Why the fitters compile with XLA's classic loop emitters (``xla_cpu_use_fusion_emitters``
 off), by measurement on the 2-core target (docs/speed.md, each against the other in one
 process): the LM programs compile 30-40 % faster, most of a first run's wait, and run 0-13 %
-slower a step; the literal fit compiles 40 % faster and runs 2.2x faster; the shape
-calibration's joint solve compiles ~25 % faster. The voxel stages add two options (below).
+slower a step; the literal fit compiles 40 % faster and runs 2.2x faster. The shape
+calibration's joint solve keeps XLA's default options: with the classic emitters it compiled
+~25 % faster but converged elsewhere on two of the six procedural hands of
+``benchmarks/foreign.py`` (their calibrated fingertip means 2.7 -> 5.5 and 4.1 -> 5.5 mm;
+docs/speed.md). The voxel stages add two options (below).
 Other backends (a GPU) compile as JAX does. ``JAXHAND_CPU_OPTIONS=off`` compiles every jaxhand program as JAX does (a long sweep
 or tracking run may prefer the LM's few percent; the carving cores then lose theirs).
 """

@@ -51,7 +51,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..camera import Camera, project
-from ..cpu_options import FITTER_OPTIONS
 from ..errors import FitError
 from ..hand import FINGERS, N_DOF, HandModel, default_hand, skin
 from ..hand.profile import LENGTH_BONES, N_LENGTH, THUMB_AXES, HandProfile, ShapeParams, hand_dims, reshape
@@ -283,7 +282,7 @@ def _residuals(y, args: _Args, *, free):
     return jnp.concatenate([r.reshape(-1), _shape_prior(theta, args)])
 
 
-@cached_jit(static_argnames=("free", "steps", "rtol", "atol"), cpu_options=FITTER_OPTIONS)
+@cached_jit(static_argnames=("free", "steps", "rtol", "atol"))
 def _joint_core(template, data, poses0, prior, theta0, G, mask, w, *, free, steps, rtol, atol):
     args = _Args(template, data, poses0, prior, G, mask, w)
     fn = functools.partial(_residuals, free=free)
