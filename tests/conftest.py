@@ -42,15 +42,16 @@ def cams3():
     return rig("3view")
 
 
-#: The test files longest first (their times in a clean-clone run on the 2-core machine, 2026-12-20:
-#: shape 165 s, fit 133, track 81, sweep 65, reliability 63, carve 55, foreign 51, fit_batch 51,
-#: compile_cache 39, notebooks 34, field 31, hand 25, layout 25, program_cache 19, calibrate 19;
-#: the rest under 10 s each). The two workers (pyproject.toml: loadfile, and no reordering by
-#: xdist, which would otherwise order the files by their number of tests) take whole files in
-#: this order, so the short ones fill the end and neither worker waits long for the other.
-_SLOW_FIRST = ("test_shape.py", "test_fit.py", "test_track.py", "test_sweep.py", "test_reliability.py",
-               "test_carve.py", "test_foreign.py", "test_fit_batch.py", "test_compile_cache.py", "test_notebooks.py",
-               "test_field.py", "test_hand.py", "test_layout.py", "test_program_cache.py", "test_calibrate.py")
+#: The test files longest first (their times in a clean-clone run on the 2-core machine, 2026-12-22,
+#: a quick hour, 5.0 min in all: shape 102 s, fit 83, track 64, foreign 49, reliability 43, carve 41,
+#: field 38, sweep 30, notebooks 26, fit_batch 19, compile_cache 13, calibrate 12, layout 12,
+#: program_cache 8; the rest under 7 s each). The two workers (pyproject.toml: loadfile, and no
+#: reordering by xdist, which would otherwise order the files by their number of tests) take whole
+#: files in this order, so the short ones fill the end and neither worker waits long for the other.
+_SLOW_FIRST = ("test_shape.py", "test_fit.py", "test_track.py", "test_foreign.py", "test_reliability.py",
+               "test_carve.py", "test_field.py", "test_sweep.py", "test_notebooks.py", "test_fit_batch.py",
+               "test_compile_cache.py", "test_calibrate.py", "test_layout.py", "test_program_cache.py",
+               "test_hand.py")
 
 
 def pytest_collection_modifyitems(config, items):
