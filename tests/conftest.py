@@ -11,15 +11,14 @@ os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 # caller wins.
 _CACHE = Path(__file__).resolve().parent.parent / ".jax_cache"
 os.environ.setdefault("JAXHAND_CACHE_DIR", str(_CACHE))
-# Compiled Python bytecode, kept in that same folder (PYTHONPYCACHEPREFIX) for every process
-# of the suite, even where the environment says PYTHONDONTWRITEBYTECODE (as this machine's
-# does): otherwise each of the suite's ~30 fresh interpreters (command lines, notebook
-# kernels, the layout test's imports of each module alone) compiles jaxhand's ~80 source
-# files again, ~1 s each time on the 2-core machine. Nothing is written beside the sources.
+# Compiled Python bytecode is written (to the usual __pycache__ folders, which git ignores) by
+# every process of the suite, even where the environment says PYTHONDONTWRITEBYTECODE (as this
+# machine's does): otherwise each of the suite's ~30 fresh interpreters (command lines, notebook
+# kernels, the layout test's imports of each module alone) compiles jaxhand's ~80 source files
+# again, ~1 s each time on the 2-core machine. (Not PYTHONPYCACHEPREFIX: Python then ignores the
+# installed packages' own bytecode and compiles jax, numpy and scipy again.)
 os.environ.pop("PYTHONDONTWRITEBYTECODE", None)
-os.environ.setdefault("PYTHONPYCACHEPREFIX", str(_CACHE / "pyc"))
 sys.dont_write_bytecode = False
-sys.pycache_prefix = os.environ["PYTHONPYCACHEPREFIX"]
 
 import pytest
 
