@@ -3,8 +3,7 @@
 What it holds: :data:`FITTER_OPTIONS` (the fitters' programs: the LM solve and its rounds,
 the start hypotheses, the literal fit, the batched cores; and the small ones around them:
 the skinning for rendering, the crop centre, fingertips, a profile's reshape),
-:data:`VOXEL_OPTIONS` (the carving cores and the field build),
-:func:`jit_kwargs`, the
+:data:`VOXEL_OPTIONS` (the carving cores and the field build), :func:`jit_kwargs`, the
 ``jax.jit`` keyword arguments that give a set of options on the CPU backend and nothing
 elsewhere, or where this jaxlib refuses them (checked once per set on a tiny program), and
 :func:`lazy_jit` (such a ``jit`` made on first use) and
@@ -20,8 +19,8 @@ slower a step; the literal fit compiles 40 % faster and runs 2.2x faster. The sh
 calibration's joint solve keeps XLA's default options: with the classic emitters it compiled
 ~25 % faster but converged elsewhere on two of the six procedural hands of
 ``benchmarks/foreign.py`` (their calibrated fingertip means 2.7 -> 5.5 and 4.1 -> 5.5 mm;
-docs/speed.md). The voxel stages add two options (below).
-Other backends (a GPU) compile as JAX does. ``JAXHAND_CPU_OPTIONS=off`` compiles every jaxhand program as JAX does (a long sweep
+docs/speed.md). The voxel stages add two options (below). Other backends (a GPU) compile
+as JAX does. ``JAXHAND_CPU_OPTIONS=off`` compiles every jaxhand program as JAX does (a long sweep
 or tracking run may prefer the LM's few percent; the carving cores then lose theirs).
 """
 

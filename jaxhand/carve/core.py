@@ -24,7 +24,7 @@ from .capacity import HEAD_LEVELS
 from .octant import classify_children, classify_level
 from .voxels import CHILD_BITS, GRAY, UNUSED, VoxelModel, pack_codes, unpack_codes
 
-__all__ = ["carve_core", "core_function", "jit_cpu", "CPU_OPTIONS"]
+__all__ = ["carve_core", "core_function", "jit_cpu"]
 
 
 @functools.lru_cache(maxsize=None)
@@ -107,15 +107,11 @@ def carve_core(sat, K, dist, R, t, origin, pads, *, size, level, capacity, H, W,
     return vm, jnp.stack(ngray).astype(jnp.int32)
 
 
-CPU_OPTIONS = VOXEL_OPTIONS
-"""XLA CPU options for the carving cores: :data:`jaxhand.cpu_options.VOXEL_OPTIONS`."""
-
-
 def jit_cpu(f):
-    """``jax.jit(f)`` with :data:`CPU_OPTIONS` where the backend is the CPU and this jaxlib
-    accepts them. The octree (through the program store, :func:`core_function`) and the
+    """``jax.jit(f)`` with :data:`jaxhand.cpu_options.VOXEL_OPTIONS` where the backend is the
+    CPU and this jaxlib accepts them. The octree (through the program store, :func:`core_function`) and the
     dense reference both compile with them, so that the two round identically."""
-    return jax.jit(f, **jit_kwargs(CPU_OPTIONS))
+    return jax.jit(f, **jit_kwargs(VOXEL_OPTIONS))
 
 
 def _carve_arrays(sat, K, dist, R, t, origin, pads, *, size, level, capacity, H, W, head, distorted, batched):
@@ -133,11 +129,11 @@ def _carve_arrays(sat, K, dist, R, t, origin, pads, *, size, level, capacity, H,
 _carve_arrays.__name__ = carve_core.__name__  # JAX's trace events (trace_count) name the core
 
 
-#: :func:`_carve_arrays` jitted with :data:`CPU_OPTIONS` (where accepted, chosen on first
-#: use) and kept in the program store, so that a second process loads the traced carve
+#: :func:`_carve_arrays` jitted with :data:`jaxhand.cpu_options.VOXEL_OPTIONS` (where accepted,
+#: chosen on first use) and kept in the program store, so that a second process loads the traced carve
 #: instead of tracing it.
 _stored_core = cached_jit(_carve_arrays, static_argnames=("size", "level", "capacity", "H", "W", "head", "distorted",
-                                                          "batched"), cpu_options=CPU_OPTIONS)
+                                                          "batched"), cpu_options=VOXEL_OPTIONS)
 
 
 @functools.lru_cache(maxsize=64)
